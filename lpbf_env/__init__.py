@@ -1,0 +1,17 @@
+"""lpbf-gym: Gymnasium environments for layer-to-layer control of 2D LPBF.
+
+Importing the package registers ``LPBF-Brick-v0`` and ``LPBF-Overhang-v0``.
+"""
+
+from gymnasium.envs.registration import register, registry
+
+from .config import PlantConfig, make_config
+from .env import LPBFLayerEnv
+
+__all__ = ["LPBFLayerEnv", "PlantConfig", "make_config"]
+__version__ = "0.1.0"
+
+for _id, _geom in (("LPBF-Brick-v0", "brick"), ("LPBF-Overhang-v0", "overhang")):
+    if _id not in registry:
+        register(id=_id, entry_point="lpbf_env.env:LPBFLayerEnv", kwargs={"geometry": _geom},
+                 max_episode_steps=10)

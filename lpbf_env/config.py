@@ -1,0 +1,353 @@
+"""Configuration of the plant and the environment: frozen dataclasses, SI units.
+
+How the 2D plane is read
+------------------------
+The plant is a vertical slice (x along the scan track, z up) through the beam
+centreline, of unit thickness (1 m) in the out-of-plane direction y. That
+direction is taken as homogeneous, so the Gaussian beam acts like a line of
+infinite extent in y: the slice receives, per metre of out-of-plane length, the
+absorbed power
+
+    q' = absorptivity * P * sqrt(2 / pi) / R      [W/m]
+
+which is the integral over x of the beam intensity on its centreline,
+I(x, y=0) = 2 P / (pi R^2) exp(-2 x^2 / R^2). Every extensive quantity of the
+plant (mass, energy, power, heat loss) is therefore per metre of out-of-plane
+length: kg/m, J/m, W/m. Temperatures, depths and lengths are ordinary K and m.
+Without out-of-plane conduction a 2D pool is not a 3D pool at the same power;
+the one calibrated parameter of the plant (the Beer-Lambert extinction
+coefficient, :class:`LaserConfig.extinction`) absorbs that difference, see
+``docs/calibration.md``.
+
+Overrides
+---------
+:func:`make_config` takes flat keyword overrides (``dx=10e-6``,
+``absorptivity=0.3``, ``n_layers=5``, ...) and routes each to the one
+sub-configuration that owns a field of that name, so ``gym.make`` can accept
+every field of every sub-configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+STEFAN_BOLTZMANN = 5.670374419e-8
+"""Stefan-Boltzmann constant, W/(m^2 K^4) (CODATA 2018, exact in the 2019 SI)."""
+
+FIDELITIES = ("thermal",)
+"""Fidelities this version of the plant integrates (see DESIGN.md, fidelity ladder)."""
+
+
+@dataclass(frozen=True)
+class MaterialConfig:
+    """304L stainless steel. Property fits are valid from room temperature to the
+    liquidus and are extrapolated linearly above it.
+
+    Attributes (SI):
+        k0, k1: conductivity k(T) = k0 + k1 T, W/(m K). Sandia Aria 304L fit as
+            implemented in idaholab/moose ``AriaLaserWeld304LStainlessSteel``
+            (15 W/(m K) at 300 K, 35 W/(m K) at 1700 K).
+        cp0, cp1: specific heat capacity cp(T) = cp0 + cp1 T, J/(kg K), same source.
+        density: kg/m^3, same source (solid value; the thermal fidelity keeps
+            particles fixed and has no thermal expansion).
+        solidus, liquidus: K, He, Fuerschbach and DebRoy 2003, J. Phys. D 36:1388.
+        latent_heat: J/kg. 2.7e5 J/kg is the upper end of the 2.5-2.7e5 J/kg
+            range used for 304 stainless steel in weld-pool models (He et al. 2003);
+            CALPHAD data (pymatlib SS304L) give 1.71e5 J/kg. Not confirmed
+            against a primary table, hence a parameter.
+        emissivity: total hemispherical emissivity of the liquid/solid surface,
+            0.37 from pulse-heating measurements of 304 at 1700-1900 K
+            (Int. J. Thermophysics, as compiled in PHYSICS.md).
+        h_convection: W/(m^2 K), free convection to the chamber gas; 10 W/(m^2 K)
+            is the common choice of LPBF thermal models (e.g. Roberts et al. 2009,
+            Int. J. Mach. Tools Manuf. 49:916). Its effect at these time scales is
+            below 0.1 % of the laser input.
+        powder_conductivity_ratio: effective conductivity of the loose bed over
+            that of the bulk metal. Loose metal powder beds in an inert gas
+            conduct at roughly 1-3 % of the bulk (Rombouts et al. 2005,
+            J. Appl. Phys. 98:013533; Gusarov et al. 2003); 0.02 is used.
+    """
+
+    k0: float = 10.7143
+    k1: float = 0.0142857
+    cp0: float = 425.75
+    cp1: float = 0.170833
+    density: float = 7900.0
+    solidus: float = 1697.0
+    liquidus: float = 1727.0
+    latent_heat: float = 2.7e5
+    emissivity: float = 0.37
+    h_convection: float = 10.0
+    powder_conductivity_ratio: float = 0.02
+
+    def conductivity(self, T: float) -> float:
+        """Bulk conductivity at temperature ``T`` (K), W/(m K)."""
+        return self.k0 + self.k1 * T
+
+    def heat_capacity(self, T: float) -> float:
+        """Specific heat capacity at ``T`` (K), J/(kg K)."""
+        return self.cp0 + self.cp1 * T
+
+    def diffusivity(self, T: float) -> float:
+        """Thermal diffusivity at ``T`` (K), m^2/s."""
+        return self.conductivity(T) / (self.density * self.heat_capacity(T))
+
+
+@dataclass(frozen=True)
+class LaserConfig:
+    """Gaussian beam with a Beer-Lambert volumetric absorption.
+
+    Intensity I(r) = 2 u / (pi R^2) exp(-2 r^2 / R^2) (the paper's eq. for the
+    beam); in the slice it deposits q(x, s) = absorptivity * I(x) * beta *
+    exp(-beta s), s the depth below the local free surface of the beam column.
+
+    Attributes (SI):
+        beam_radius: R, m (paper: 40 um).
+        absorptivity: fraction of the beam power absorbed (paper: 0.27).
+        extinction: beta, 1/m. The one calibrated parameter of the plant: set so
+            that the first layer at 125 W has a mean depth within 20-40 um and the
+            30 um target is reachable within 100-150 W over all ten layers
+            (``scripts/calibrate.py``, ``docs/calibration.md``).
+    """
+
+    beam_radius: float = 40e-6
+    absorptivity: float = 0.27
+    extinction: float = 1.0 / 12e-6
+    slice_model: str = "wall"
+    wall_width: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.slice_model not in ("wall", "line"):
+            raise ValueError(f"slice_model={self.slice_model!r}; choose 'wall' or 'line'")
+
+    def line_power(self, power: float) -> float:
+        """Absorbed power per metre of out-of-plane length, W/m, for beam power ``power`` W.
+
+        ``"wall"``: A P erf(sqrt 2) / w, the part of the beam that falls on a wall
+        of width w (default 2R) spread over that width; ``"line"``: A P sqrt(2/pi) / R,
+        the centreline intensity of a beam infinitely extended out of plane.
+        """
+        if self.slice_model == "line":
+            return self.absorptivity * power * math.sqrt(2.0 / math.pi) / self.beam_radius
+        w = self.wall_width if self.wall_width is not None else 2.0 * self.beam_radius
+        return self.absorptivity * power * math.erf(math.sqrt(2.0)) / w
+
+
+@dataclass(frozen=True)
+class ProcessConfig:
+    """Scan, cooling, power bounds and the part (paper's "Simulation Setup").
+
+    Attributes (SI):
+        scan_speed: m/s (paper: 1.5 m/s).
+        track_length: m, length of the scan track and of the substrate (2 mm).
+        substrate_height: m (0.15 mm).
+        cooling_factor: cooling (and recoating) time as a multiple of the scan time (1.5).
+        n_controls: N, number of piecewise-constant power samples per layer (40).
+        power_min, power_max: W, laser power bounds where the laser is on (100, 150).
+        ambient_temperature: K, initial temperature of the substrate and of fresh
+            powder, and the gas temperature for radiation and convection (293 K).
+        base_plate_temperature: K, Dirichlet temperature of the base plate under
+            the substrate (held by three rows of fixed particles).
+        n_layers: number of printed layers (10).
+        geometry: ``"brick"``, ``"overhang"`` or a user mask, see :mod:`lpbf_env.geometry`.
+        target_depth: m, the melt pool depth reference (30 um).
+    """
+
+    scan_speed: float = 1.5
+    track_length: float = 2e-3
+    substrate_height: float = 0.15e-3
+    cooling_factor: float = 1.5
+    n_controls: int = 40
+    power_min: float = 100.0
+    power_max: float = 150.0
+    ambient_temperature: float = 293.0
+    base_plate_temperature: float = 293.0
+    n_layers: int = 10
+    geometry: Any = "brick"
+    target_depth: float = 30e-6
+
+    @property
+    def scan_time(self) -> float:
+        """Time for one pass of the laser over the track, s."""
+        return self.track_length / self.scan_speed
+
+    @property
+    def cooling_time(self) -> float:
+        """Cooling (and recoating) time after each scan, s."""
+        return self.cooling_factor * self.scan_time
+
+    @property
+    def segment_time(self) -> float:
+        """Duration of one of the N power samples, s."""
+        return self.scan_time / self.n_controls
+
+
+@dataclass(frozen=True)
+class PowderConfig:
+    """Powder layer model.
+
+    ``model="packing"``: each layer is a seeded random monolayer of circular
+    grains of diameter ``grain_diameter`` laid on the track by random sequential
+    placement (gaps between neighbouring grains drawn from an exponential law
+    whose mean gives a linear coverage ``coverage``). Because particles of the
+    thermal fidelity do not move, the loose bed cannot consolidate when it
+    melts; the grains' solid area is therefore redistributed over a running
+    window of one grain diameter into a consolidated-equivalent layer: column by
+    column, the number of SPH particle rows is the local solid height divided by
+    dx (rounded). The layer has the metal the grains have (mean thickness about
+    coverage x pi/4 x grain_diameter, ~27 um for 40 um grains), and the
+    melt pool depth keeps the paper's meaning (bounding box of fully molten
+    metal) in every fidelity. Powder particles conduct with
+    ``MaterialConfig.powder_conductivity_ratio`` x k(T) until their fraction of
+    fluid reaches 1 once, after which they are part of the solid part.
+
+    Attributes:
+        model: ``"packing"`` (the only model of the thermal fidelity).
+        grain_diameter: m (paper: 40 um).
+        coverage: fraction of the track length covered by grain diameters (-).
+        smoothing_window: m, width of the running window of the redistribution.
+    """
+
+    model: str = "packing"
+    grain_diameter: float = 40e-6
+    coverage: float = 0.85
+    smoothing_window: float = 40e-6
+
+
+@dataclass(frozen=True)
+class ResolutionConfig:
+    """Spatial and temporal resolution.
+
+    Attributes (SI):
+        dx: initial particle spacing, m (paper: 7 um).
+        h_factor: smoothing length over dx (paper: 1.3); kernel support 2h.
+        dt_safety: the step is this fraction of the explicit stability limit of
+            the conduction operator (see :mod:`lpbf_env.sph.stability`).
+        dt: force a time step, s (None: from the limits). A forced step above the
+            limit raises :class:`~lpbf_env.sph.stability.StabilityError` unless
+            ``check_stability`` is False, in which case the divergence guard
+            stops the run when it blows up.
+        check_stability: check a forced ``dt`` against the limit before running.
+        base_rows: rows of fixed base-plate particles under the substrate (-).
+        trace_every: physical time between two fine trace samples, s.
+    """
+
+    dx: float = 7e-6
+    h_factor: float = 1.3
+    dt_safety: float = 0.9
+    dt: float | None = None
+    check_stability: bool = True
+    base_rows: int = 3
+    trace_every: float = 5e-6
+
+    @property
+    def h(self) -> float:
+        """Smoothing length, m."""
+        return self.h_factor * self.dx
+
+
+@dataclass(frozen=True)
+class ControlWeights:
+    """Default weights of the depth-tracking cost, shared by the env reward and the MPC.
+
+    Per control instant the cost is
+        q * ((d_i - d_ref) / d_ref)^2 + r * ((u_i - u_{i-1}) / (u_max - u_min))^2,
+    dimensionless; the env reward is minus its mean over the N instants, the MPC
+    minimises its sum (the paper's OCP with Q = q / d_ref^2 and
+    R = r / (u_max - u_min)^2 in SI units).
+    """
+
+    q: float = 1.0
+    r: float = 0.05
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Everything the plant and the environment need, with the paper's defaults."""
+
+    fidelity: str = "thermal"
+    material: MaterialConfig = field(default_factory=MaterialConfig)
+    laser: LaserConfig = field(default_factory=LaserConfig)
+    process: ProcessConfig = field(default_factory=ProcessConfig)
+    powder: PowderConfig = field(default_factory=PowderConfig)
+    resolution: ResolutionConfig = field(default_factory=ResolutionConfig)
+    weights: ControlWeights = field(default_factory=ControlWeights)
+
+    def __post_init__(self) -> None:
+        if self.fidelity not in FIDELITIES:
+            raise ValueError(
+                f"fidelity={self.fidelity!r} is not available; choose one of {FIDELITIES}"
+            )
+        p, r = self.process, self.resolution
+        if p.n_controls < 1 or p.n_layers < 1:
+            raise ValueError("n_controls and n_layers must be at least 1")
+        if not 0.0 < p.power_min <= p.power_max:
+            raise ValueError(f"need 0 < power_min <= power_max, got {p.power_min}, {p.power_max}")
+        if r.dx <= 0 or r.dx > p.substrate_height / 3:
+            raise ValueError(f"dx={r.dx} m must be positive and at most a third of the substrate")
+        if not 0.0 < r.dt_safety <= 1.0:
+            raise ValueError(f"dt_safety={r.dt_safety} must be in (0, 1]")
+        if self.powder.model != "packing":
+            raise ValueError(f"powder model {self.powder.model!r} unknown; the thermal "
+                             "fidelity uses 'packing'")
+
+
+_SECTIONS = ("material", "laser", "process", "powder", "resolution", "weights")
+
+
+def config_fields() -> dict[str, str]:
+    """Map of every overridable field name to the sub-configuration that owns it."""
+    owners: dict[str, str] = {"fidelity": ""}
+    base = PlantConfig()
+    for section in _SECTIONS:
+        for f in fields(getattr(base, section)):
+            if f.name in owners:
+                raise RuntimeError(f"field name {f.name!r} is not unique across sections")
+            owners[f.name] = section
+    return owners
+
+
+def make_config(base: PlantConfig | None = None, **overrides: Any) -> PlantConfig:
+    """Return ``base`` (default: the paper's setup) with flat keyword overrides.
+
+    A key may be a field of any section (``dx``, ``absorptivity``, ``n_layers``,
+    ``geometry``, ``target_depth``, ...), a whole section (``powder=PowderConfig(...)``
+    or a dict of its fields), or ``fidelity``. Unknown keys raise ``TypeError``
+    listing the valid ones.
+    """
+    cfg = base or PlantConfig()
+    owners = config_fields()
+    per_section: dict[str, dict[str, Any]] = {s: {} for s in _SECTIONS}
+    top: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key in _SECTIONS:
+            current = getattr(cfg, key)
+            if isinstance(value, dict):
+                value = replace(current, **value)
+            elif not isinstance(value, type(current)):
+                raise TypeError(f"{key}= takes a {type(current).__name__} or a dict")
+            top[key] = value
+        elif key == "fidelity":
+            top[key] = value
+        elif key in owners:
+            per_section[owners[key]][key] = value
+        else:
+            raise TypeError(
+                f"unknown configuration key {key!r}; valid keys: {sorted(owners) + list(_SECTIONS)}"
+            )
+    for section, vals in per_section.items():
+        if vals:
+            top[section] = replace(top.get(section, getattr(cfg, section)), **vals)
+    return replace(cfg, **top)
+
+
+def to_dict(cfg: PlantConfig) -> dict[str, Any]:
+    """Plain-dict view of a configuration (for metadata blocks in data files)."""
+    d = dataclasses.asdict(cfg)
+    g = d["process"]["geometry"]
+    if not isinstance(g, str):
+        d["process"]["geometry"] = "custom"
+    return d

@@ -1,0 +1,191 @@
+"""The layer-to-layer LPBF environment: one step prints one layer."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from .config import PlantConfig, make_config
+from .geometry import Geometry, make_geometry
+from .sph.plant import LayerResult, ThermalPlant
+from .sph.stability import T_CAP
+
+
+class LPBFLayerEnv(gym.Env):
+    """Layer-to-layer control of a 2D laser powder bed fusion print.
+
+    ## Description
+
+    A part is printed on a 2 mm x 0.15 mm 304L substrate, one layer per step:
+    a powder layer is spread, the laser scans the 2 mm track at 1.5 m/s
+    (1.33 ms) with the power profile given as the action, the part cools for
+    1.5 x the scan time, and the melt pool and surface temperature are measured.
+    Behind the env is a Numba SPH plant (:class:`lpbf_env.sph.plant.ThermalPlant`);
+    heat builds up from layer to layer, so a constant power gives a melt pool that
+    deepens as the print goes on. This is the setting of Liao-McPherson et al.,
+    "Layer-to-Layer Melt Pool Control in Laser Powder Bed Fusion".
+
+    ## Action space
+
+    ``Box(power_min, power_max, (N,), float32)``, N = 40: the laser power in W
+    over each of the N equal segments of the scan (default bounds 100-150 W).
+    Finite values outside the bounds are clipped (count in ``info["n_clipped"]``);
+    on segments where the geometry has the laser off the power is forced to 0
+    (count of non-zero requests there in ``info["n_forced_off"]``). A wrong shape
+    or a non-finite value raises ``ValueError`` and leaves the plant untouched.
+
+    ## Observation space
+
+    ``Box(0, 6000, (1,), float32)``: theta, the mean temperature (K) of the part's
+    top surface at the start of the layer to be printed next, i.e. after the
+    previous layer has cooled and before powder is spread. Exactly: for every
+    lattice column under the laser-on segments of the layer just printed (all
+    columns before the first layer), the top-most particle that is not loose
+    powder. This is the scheduling parameter of the paper's LPV model.
+
+    ## Reward
+
+    Minus the mean over the N control instants of the dimensionless cost
+
+        q ((d_i - d_ref) / d_ref)^2 + r ((u_i - u_{i-1}) / (u_max - u_min))^2,
+
+    d_i the melt pool depth (m) at the end of segment i, d_ref the target depth
+    (default 30 um), u_i the applied power (W) with u_{-1} = u_min. The default
+    weights q = 1, r = 0.05 (:class:`lpbf_env.config.ControlWeights`) are the
+    ones the LPV-MPC agent uses. A perfect print at constant power scores 0.
+
+    ## Starting state
+
+    The substrate and the base plate at the ambient temperature (293 K); the
+    powder packing of every layer is drawn from the env's ``np_random``, so the
+    same seed and actions give the same trajectory.
+
+    ## Episode end
+
+    ``terminated`` is True after the last layer (``n_layers``, default 10).
+    The registered envs carry ``max_episode_steps = 10``; when overriding
+    ``n_layers`` pass ``max_episode_steps=n_layers`` to ``gym.make`` too.
+
+    ## Info (a stable contract, SI units)
+
+    ``depth``, ``length``, ``peak_temperature``: float64 (N,), m, m, K, sampled at
+    the end of each segment of the layer just printed; ``theta``: K, the
+    observation that preceded the step; ``power``: (N,) W actually applied;
+    ``layer``: index of the layer just printed; ``next_layer``; ``next_mask``:
+    bool (N,), laser-on set of the layer to print next (also in ``reset``'s
+    info; all False after the last layer); ``surface_temperature_end_of_scan``:
+    K; ``timings``: wall seconds per phase (powder, scan, cool, measure, total);
+    ``energy_balance``: J/m (laser_input, surface_losses, base_plate,
+    powder_added, internal_change, residual, relative_residual);
+    ``n_clipped``, ``n_forced_off``: counts; ``trace``: (n, 5) fine trace
+    (t s, depth m, length m, peak temperature K, beam x m); ``reward_terms``.
+
+    ## Arguments
+
+    ``gym.make("LPBF-Brick-v0", **overrides)``: any field of
+    :class:`lpbf_env.config.PlantConfig` and its sections by name, e.g.
+    ``dx=10e-6``, ``n_layers=5``, ``geometry="overhang"`` or a bool
+    (n_layers, N) mask, ``target_depth=25e-6``, ``absorptivity=0.3``,
+    ``powder={"coverage": 0.8}``, ``fidelity="thermal"``; or ``config=PlantConfig(...)``.
+    ``render_mode="rgb_array"``: the temperature field with the melt pool outline.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+    def __init__(self, render_mode: str | None = None, config: PlantConfig | None = None,
+                 **overrides: Any):
+        geom = overrides.get("geometry")
+        if geom is not None and not isinstance(geom, str) and "n_layers" not in overrides:
+            shape = geom.masks.shape if isinstance(geom, Geometry) else np.shape(geom)
+            overrides["n_layers"] = int(shape[0])
+        self.cfg = make_config(config, **overrides)
+        p = self.cfg.process
+        self.geometry = make_geometry(p.geometry, p.n_layers, p.n_controls)
+        self.plant = ThermalPlant(self.cfg, self.geometry)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r}; supported: "
+                             f"{self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self.action_space = spaces.Box(p.power_min, p.power_max, (p.n_controls,), np.float32)
+        self.observation_space = spaces.Box(0.0, T_CAP, (1,), np.float32)
+        self.last_result: LayerResult | None = None
+
+    # ------------------------------------------------------------------ API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        spec_steps = getattr(self.spec, "max_episode_steps", None) if self.spec else None
+        if spec_steps is not None and spec_steps < self.cfg.process.n_layers:
+            warnings.warn(
+                f"max_episode_steps={spec_steps} < n_layers={self.cfg.process.n_layers}: the "
+                "episode will be truncated; pass max_episode_steps=n_layers to gym.make",
+                stacklevel=2)
+        plant_seed = np.random.SeedSequence(int(self.np_random.integers(0, 2**63 - 1)))
+        theta = self.plant.reset(plant_seed)
+        self.last_result = None
+        self._prev_power = float(self.cfg.process.power_min)
+        info = {"next_mask": self.plant.next_mask(), "next_layer": 0, "theta": theta}
+        return self._obs(theta), info
+
+    def step(self, action):
+        if self.plant.particles is None:
+            raise RuntimeError("call reset() before step()")
+        if self.plant.done:
+            raise RuntimeError("the part is finished (terminated); call reset()")
+        p = self.cfg.process
+        u = np.asarray(action, dtype=np.float64)
+        if u.shape != (p.n_controls,):
+            raise ValueError(f"action must have shape ({p.n_controls},) in W, got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            bad = np.flatnonzero(~np.isfinite(u))
+            raise ValueError(f"action has non-finite values at segments {bad.tolist()}")
+        mask = self.plant.next_mask()
+        clipped = np.clip(u, p.power_min, p.power_max)
+        n_clipped = int(np.count_nonzero(clipped[mask] != u[mask]))
+        n_forced_off = int(np.count_nonzero(u[~mask] != 0.0))
+        applied = np.where(mask, clipped, 0.0)
+        result = self.plant.print_layer(applied)
+        self.last_result = result
+
+        w = self.cfg.weights
+        depth_err = (result.depth - p.target_depth) / p.target_depth
+        du = np.diff(np.concatenate([[p.power_min], applied])) / (p.power_max - p.power_min)
+        tracking = float(w.q * np.mean(depth_err ** 2))
+        smooth = float(w.r * np.mean(du ** 2))
+        reward = -(tracking + smooth)
+        terminated = self.plant.done
+        info = {
+            "depth": result.depth.copy(),
+            "length": result.length.copy(),
+            "peak_temperature": result.peak_temperature.copy(),
+            "theta": float(result.theta),
+            "power": applied,
+            "layer": result.layer,
+            "next_layer": self.plant.layer,
+            "next_mask": self.plant.next_mask(),
+            "surface_temperature_end_of_scan": float(result.surface_temperature_end_of_scan),
+            "timings": dict(result.timings),
+            "energy_balance": dict(result.energy_balance),
+            "n_clipped": n_clipped,
+            "n_forced_off": n_forced_off,
+            "trace": result.trace,
+            "reward_terms": {"tracking": tracking, "smoothness": smooth},
+        }
+        return self._obs(result.theta_next), reward, terminated, False, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from .render import field_image
+
+        title = f"layer {self.plant.layer} printed" if self.plant.layer else "substrate"
+        return field_image(self.plant.field(), self.cfg.resolution.dx, title=title)
+
+    # -------------------------------------------------------------- helpers
+    def _obs(self, theta: float) -> np.ndarray:
+        if not np.isfinite(theta):
+            raise RuntimeError("plant returned a non-finite surface temperature")
+        return np.array([np.clip(theta, 0.0, T_CAP)], dtype=np.float32)

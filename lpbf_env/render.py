@@ -1,0 +1,46 @@
+"""Pictures of the plant: the temperature field with the melt pool outline."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def field_grid(field: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lattice images (rows = z up) of T (K) and fof; NaN where there is no particle."""
+    ix, iz = field["ix"], field["iz"]
+    iz0 = iz.min()
+    shape = (iz.max() - iz0 + 1, ix.max() + 1)
+    T = np.full(shape, np.nan)
+    F = np.full(shape, np.nan)
+    T[iz - iz0, ix] = field["T"]
+    F[iz - iz0, ix] = field["fof"]
+    return T, F, ix, iz
+
+
+def field_image(field: dict, dx: float, title: str = "", width_px: int = 960) -> np.ndarray:
+    """RGB uint8 image (H, W, 3) of the temperature field with the fof = 1 outline."""
+    T, F, ix, iz = field_grid(field)
+    z_lo = (iz.min()) * dx
+    extent = (0.0, T.shape[1] * dx * 1e3, z_lo * 1e3, (iz.max() + 1) * dx * 1e3)
+    # z in the field dict is relative to the substrate top; shift the image accordingly
+    z_shift = float(field["z"].min() - (iz.min() + 0.5) * dx) * 1e3
+    extent = (extent[0], extent[1], extent[2] + z_shift, extent[3] + z_shift)
+    fig, ax = plt.subplots(figsize=(width_px / 100, 3.0), dpi=100)
+    im = ax.imshow(T, origin="lower", extent=extent, aspect="auto", cmap="inferno",
+                   vmin=293.0, vmax=max(2000.0, float(np.nanmax(T))))
+    if np.nanmax(F) >= 1.0:
+        ax.contour(np.nan_to_num(F), levels=[0.999], origin="lower", extent=extent,
+                   colors="cyan", linewidths=1.0)
+    fig.colorbar(im, ax=ax, label="temperature (K)")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("z (mm)")
+    ax.set_title(title + "  (cyan: melt pool, fraction of fluid = 1)")
+    fig.tight_layout()
+    fig.canvas.draw()
+    img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return img

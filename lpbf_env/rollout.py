@@ -1,0 +1,103 @@
+"""Run an agent through an env, one episode, and keep what every layer produced."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+
+@dataclass
+class EpisodeRecord:
+    """Per-layer results of one print (SI units); arrays are stacked over layers."""
+
+    label: str
+    scan_time: float
+    cooling_time: float
+    observations: list[float] = field(default_factory=list)
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+
+    def stack(self, key: str) -> np.ndarray:
+        return np.array([info[key] for info in self.infos])
+
+    @property
+    def layer_time(self) -> float:
+        """Scan plus cooling time of one layer, s."""
+        return self.scan_time + self.cooling_time
+
+    @property
+    def n_layers(self) -> int:
+        return len(self.infos)
+
+    @property
+    def masks(self) -> np.ndarray:
+        return np.array([info["power"] > 0 for info in self.infos])
+
+    def layer_mean(self, key: str) -> np.ndarray:
+        """Mean of an (N,) info entry over the laser-on segments of each layer."""
+        vals = self.stack(key)
+        power = self.stack("power")
+        out = np.full(len(vals), np.nan)
+        for i, (v, p) in enumerate(zip(vals, power, strict=True)):
+            on = p > 0
+            if on.any():
+                out[i] = v[on].mean()
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "label": self.label,
+            "mean_depth_m": self.layer_mean("depth").tolist(),
+            "mean_length_m": self.layer_mean("length").tolist(),
+            "mean_power_W": self.layer_mean("power").tolist(),
+            "theta_K": self.stack("theta").tolist(),
+            "surface_end_of_scan_K": self.stack("surface_temperature_end_of_scan").tolist(),
+            "return": float(np.sum(self.rewards)),
+            "wall_s": float(sum(i["timings"]["total"] for i in self.infos)),
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Atomic ``.npz`` (no pickle) with a JSON metadata entry."""
+        arrays = {k: self.stack(k) for k in ("depth", "length", "peak_temperature", "power",
+                                              "theta", "surface_temperature_end_of_scan")}
+        arrays["rewards"] = np.array(self.rewards)
+        for i, info in enumerate(self.infos):
+            arrays[f"trace_{i}"] = info["trace"]
+        meta = {"label": self.label, "scan_time": self.scan_time,
+                "cooling_time": self.cooling_time,
+                "timings": [i["timings"] for i in self.infos],
+                "energy_balance": [i["energy_balance"] for i in self.infos]}
+        arrays["metadata"] = np.array(json.dumps(meta))
+        path = os.fspath(path)
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path) or ".", suffix=".npz")
+        os.close(fd)
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)
+
+
+def run_episode(env, agent, seed: int | None = 0, label: str | None = None,
+                progress: bool = True) -> EpisodeRecord:
+    """Print a whole part with ``agent.act(observation, info)`` choosing each layer."""
+    obs, info = env.reset(seed=seed)
+    p = env.unwrapped.cfg.process
+    rec = EpisodeRecord(label or repr(agent), p.scan_time, p.cooling_time)
+    n = env.unwrapped.cfg.process.n_layers
+    bar = tqdm(total=n, desc=rec.label, unit="layer", disable=not progress, leave=False)
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action = agent.act(obs, info)
+        rec.observations.append(float(obs[0]))
+        obs, reward, terminated, truncated, info = env.step(action)
+        rec.infos.append(info)
+        rec.rewards.append(float(reward))
+        bar.update(1)
+        bar.set_postfix(depth_um=f"{info['depth'][info['power'] > 0].mean() * 1e6:.1f}"
+                        if (info["power"] > 0).any() else "-")
+    bar.close()
+    return rec

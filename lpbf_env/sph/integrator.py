@@ -1,0 +1,86 @@
+"""Time integration of the thermal equations: forward Euler on the enthalpy.
+
+One call of :func:`advance` runs a stretch of constant laser power (a control
+segment of the scan, or the cooling phase) entirely inside Numba, so the
+Python overhead is per segment, not per step. Each step:
+
+1. T, k <- H                     (:func:`.thermal.update_properties`)
+2. base-plate flux bookkeeping   (:func:`.thermal.fixed_boundary_power`)
+3. H += dt * conduction          (:func:`.thermal.conduction_update`)
+4. H += dt * laser source        (:func:`.thermal.laser_deposit`, beam at mid-step)
+5. H -= dt * surface losses      (:func:`.thermal.surface_losses`)
+
+All right-hand sides use the temperatures of the start of the step. Every
+``check_every`` steps the temperatures are checked (finite, not below
+``t_lo``, not above ``t_hi``); the first offending particle stops the run and
+is returned to the caller, which raises :class:`.stability.StabilityError`.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from .melt_pool import melt_pool_sample
+from .thermal import (
+    FIXED,
+    conduction_update,
+    fixed_boundary_power,
+    laser_deposit,
+    surface_losses,
+    update_properties,
+)
+
+OK, NONFINITE, TOO_COLD, TOO_HOT = 0, 1, 2, 3
+
+
+@nb.njit(cache=True)
+def _check(T, kind, t_lo, t_hi):
+    for i in range(T.shape[0]):
+        if kind[i] == FIXED:
+            continue
+        Ti = T[i]
+        if not np.isfinite(Ti):
+            return NONFINITE, i
+        if Ti < t_lo:
+            return TOO_COLD, i
+        if Ti > t_hi:
+            return TOO_HOT, i
+    return OK, -1
+
+
+@nb.njit(cache=True)
+def advance(H, T, k, kind, mass, z, ix, iz, indptr, indices, G, fixed_idx, top_idx, col_x,
+            col_ptr, mat, dt, n_steps, t0, x_laser0, speed, line_power, beam_radius, beta, dx,
+            emissivity, h_conv, t_amb, trace_stride, step0, trace, trace_pos, t_lo, t_hi,
+            check_every, energy):
+    """Advance ``n_steps`` steps of ``dt`` (s) at constant absorbed ``line_power`` (W/m).
+
+    ``trace`` (n, 5) receives rows (t s, depth cells, length cells, peak T K, beam x m)
+    every ``trace_stride`` global steps from row ``trace_pos``; ``energy`` (3,)
+    accumulates laser input, surface losses and base-plate outflow (J/m).
+    Returns (status, particle, global step at failure, new trace_pos).
+    """
+    for s in range(n_steps):
+        gstep = step0 + s
+        t = t0 + s * dt
+        update_properties(H, kind, mat, T, k)
+        if check_every > 0 and gstep % check_every == 0:
+            status, bad = _check(T, kind, t_lo, t_hi)
+            if status != OK:
+                return status, bad, gstep, trace_pos
+        energy[2] += dt * fixed_boundary_power(fixed_idx, indptr, indices, G, T, k)
+        conduction_update(indptr, indices, G, T, k, mass, kind, dt, H)
+        xl = x_laser0 + speed * (s + 0.5) * dt
+        energy[0] += dt * laser_deposit(xl, line_power, beam_radius, beta, dx, col_x, col_ptr,
+                                        z, kind, mass, dt, H)
+        energy[1] += dt * surface_losses(top_idx, T, mass, dx, emissivity, h_conv, t_amb, dt, H)
+        if trace_stride > 0 and (gstep + 1) % trace_stride == 0 and trace_pos < trace.shape[0]:
+            d, l, tp = melt_pool_sample(H, mat, ix, iz, kind)
+            trace[trace_pos, 0] = t + dt
+            trace[trace_pos, 1] = d
+            trace[trace_pos, 2] = l
+            trace[trace_pos, 3] = tp
+            trace[trace_pos, 4] = x_laser0 + speed * (s + 1) * dt
+            trace_pos += 1
+    return OK, -1, step0 + n_steps, trace_pos

@@ -1,0 +1,129 @@
+"""Particle state as struct-of-arrays, and the structures derived from it.
+
+All particles sit on a lattice of spacing dx: column ``ix`` (x = (ix + 1/2) dx)
+and row ``iz`` (z = (iz + 1/2) dx - substrate_height, so the substrate top is
+z = 0). Particles are kept sorted by (column, row) so that a column is a
+contiguous slice (``col_ptr``) and the neighbours of a particle lie close in
+memory. Everything derived (CSR neighbours, pair coefficients, columns, free
+surface) is rebuilt only when particles are added.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .kernels import SUPPORT
+from .neighbors import build_csr
+from .thermal import FIXED, pair_coefficients
+
+
+def lattice_laplacian_constant(dx: float, h: float) -> float:
+    """C = sum_j V_j F_ij z_ij^2 over the lattice neighbours of an interior particle,
+    F_ij = -(r_ij dW/dr) / (r_ij^2 + 0.01 h^2).
+
+    The Brookshaw/Cleary-Monaghan Laplacian of T = z^2/2 on the lattice is C
+    instead of 1 (C = 0.963 for h = 1.3 dx with the Wendland C2 kernel): the kernel
+    sum is not exactly its integral. The pair coefficients are divided by C so
+    that the operator is exact for quadratics in the interior; the factor is
+    uniform, so the operator stays symmetric and conservative.
+    """
+    from .kernels import wendland_dwdr
+
+    n = int(np.ceil(SUPPORT * h / dx)) + 1
+    total = 0.0
+    for a in range(-n, n + 1):
+        for b in range(-n, n + 1):
+            r = dx * np.hypot(a, b)
+            if 0.0 < r < SUPPORT * h:
+                f = -r * wendland_dwdr(r, h) / (r * r + 0.01 * h * h)
+                total += dx * dx * f * (b * dx) ** 2
+    return total
+
+
+@dataclass
+class ParticleSet:
+    """Particles of one plant. Extensive quantities are per metre out of plane."""
+
+    dx: float
+    h: float
+    z0: float
+    x: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    z: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ix: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    iz: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
+    kind: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    layer: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int16))
+    H: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    mass: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    vol: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # derived, rebuilt by `rebuild`
+    T: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    k: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    indptr: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
+    indices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    G: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    col_ptr: np.ndarray = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
+    col_x: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    top_idx: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    fixed_idx: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def n(self) -> int:
+        return int(self.x.shape[0])
+
+    @property
+    def n_free(self) -> int:
+        return int(np.count_nonzero(self.kind != FIXED))
+
+    def add(self, ix: np.ndarray, iz: np.ndarray, kind: int, layer: int, H: float,
+            density: float) -> None:
+        """Append particles at lattice sites (ix, iz) with enthalpy H (J/kg)."""
+        ix = np.asarray(ix, dtype=np.int32)
+        iz = np.asarray(iz, dtype=np.int32)
+        n = ix.size
+        vol = self.dx * self.dx
+        self.ix = np.concatenate([self.ix, ix])
+        self.iz = np.concatenate([self.iz, iz])
+        self.x = np.concatenate([self.x, (ix + 0.5) * self.dx])
+        self.z = np.concatenate([self.z, (iz + 0.5) * self.dx + self.z0])
+        self.kind = np.concatenate([self.kind, np.full(n, kind, dtype=np.int8)])
+        self.layer = np.concatenate([self.layer, np.full(n, layer, dtype=np.int16)])
+        self.H = np.concatenate([self.H, np.full(n, H)])
+        self.mass = np.concatenate([self.mass, np.full(n, density * vol)])
+        self.vol = np.concatenate([self.vol, np.full(n, vol)])
+
+    def rebuild(self) -> None:
+        """Sort by (column, row) and rebuild every derived structure."""
+        order = np.lexsort((self.iz, self.ix))
+        for name in ("x", "z", "ix", "iz", "kind", "layer", "H", "mass", "vol"):
+            setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
+        self.T = np.empty(self.n)
+        self.k = np.empty(self.n)
+        self.indptr, self.indices = build_csr(self.x, self.z, SUPPORT * self.h)
+        self.G = pair_coefficients(self.x, self.z, self.vol, self.indptr, self.indices, self.h)
+        self.G *= 1.0 / lattice_laplacian_constant(self.dx, self.h)
+        cols, starts = np.unique(self.ix, return_index=True)
+        if not np.array_equal(cols, np.arange(cols.size)):
+            raise RuntimeError("every lattice column must hold at least one particle")
+        # rows of a column must be contiguous for the Beer-Lambert depth below the surface
+        self.col_ptr = np.append(starts, self.n).astype(np.int64)
+        self.col_x = (cols + 0.5) * self.dx
+        self.top_idx = self.col_ptr[1:] - 1
+        if np.any(self.kind[self.top_idx] == FIXED):
+            raise RuntimeError("a column has no free particle on top of the base plate")
+        self.fixed_idx = np.flatnonzero(self.kind == FIXED).astype(np.int64)
+
+    def max_row_sum_over_mass(self) -> float:
+        """max_i sum_j G_ij / m_i over the free particles (enters the step limit)."""
+        row = np.zeros(self.n)
+        nonempty = np.diff(self.indptr) > 0
+        row[nonempty] = np.add.reduceat(self.G, self.indptr[:-1][nonempty])
+        free = self.kind != FIXED
+        return float(np.max(row[free] / self.mass[free]))
+
+    def column_of_segment(self, track_length: float, n_segments: int) -> np.ndarray:
+        """Control segment (0..N-1) under each lattice column."""
+        seg = np.floor(self.col_x / (track_length / n_segments)).astype(np.int64)
+        return np.clip(seg, 0, n_segments - 1)

@@ -1,0 +1,319 @@
+"""Multi-layer LPBF simulator: powder -> scan -> cool -> measure, layer after layer.
+
+:class:`ThermalPlant` knows nothing of Gymnasium: it takes a power profile
+(W, one value per control segment) and returns a :class:`LayerResult` with the
+melt pool traces, the scheduling parameter theta, the energy balance and the
+wall time of each phase.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import PlantConfig
+from ..geometry import Geometry, make_geometry
+from .integrator import NONFINITE, OK, TOO_COLD, TOO_HOT, advance
+from .melt_pool import melt_pool_sample, surface_temperature
+from .particles import ParticleSet
+from .powder import layer_rows
+from .stability import (
+    T_CAP,
+    StabilityError,
+    diffusion_dt_limit,
+    divergence_message,
+    laser_dt_limit,
+)
+from .thermal import (
+    FIXED,
+    POWDER,
+    SOLID,
+    enthalpy,
+    fraction_of_fluid,
+    material_array,
+    update_properties,
+)
+
+# The guard's lower bound: by the maximum principle of a stable step no
+# temperature falls below the coldest boundary; 50 K of slack covers round-off.
+_COLD_SLACK = 50.0
+_CHECK_EVERY = 4
+
+
+@dataclass
+class LayerResult:
+    """What one printed layer produced. SI units throughout.
+
+    ``depth``, ``length``, ``peak_temperature`` (shape (N,)) are sampled at the
+    end of each control segment i (the LPV state x^{i+1}); ``trace`` holds the
+    same quantities at the finer rate ``trace_every`` over scan and cooling,
+    columns (t s from layer start, depth m, length m, peak temperature K, beam x m).
+    """
+
+    layer: int
+    mask: np.ndarray
+    power: np.ndarray
+    depth: np.ndarray
+    length: np.ndarray
+    peak_temperature: np.ndarray
+    theta: float
+    surface_temperature_end_of_scan: float
+    theta_next: float
+    trace: np.ndarray
+    energy_balance: dict
+    timings: dict
+    n_particles: int
+    n_steps: int
+    dt: float
+
+    @property
+    def mean_depth(self) -> float:
+        """Mean depth (m) over the laser-on segments (0 if the laser stayed off)."""
+        return float(self.depth[self.mask].mean()) if self.mask.any() else 0.0
+
+    @property
+    def mean_length(self) -> float:
+        """Mean length (m) over the laser-on segments."""
+        return float(self.length[self.mask].mean()) if self.mask.any() else 0.0
+
+
+@dataclass
+class PrintResult:
+    """A whole print: the layers in order."""
+
+    layers: list[LayerResult] = field(default_factory=list)
+
+    def stack(self, name: str) -> np.ndarray:
+        """Stack a per-layer attribute, e.g. ``stack("depth")`` -> (n_layers, N)."""
+        return np.array([getattr(r, name) for r in self.layers])
+
+
+class ThermalPlant:
+    """The thermal fidelity: fixed SPH particles, enthalpy conduction, laser, losses.
+
+    Usage::
+
+        plant = ThermalPlant(make_config(n_layers=3))
+        theta = plant.reset(seed=0)
+        result = plant.print_layer(np.full(40, 125.0))
+    """
+
+    def __init__(self, cfg: PlantConfig, geometry: Geometry | None = None):
+        self.cfg = cfg
+        p = cfg.process
+        self.geometry = geometry or make_geometry(p.geometry, p.n_layers, p.n_controls)
+        self.mat = material_array(cfg.material, p.ambient_temperature)
+        self.particles: ParticleSet | None = None
+        self.layer = 0
+        self.theta = float("nan")
+        self.time = 0.0
+        self._rng = np.random.default_rng()
+        self._dt_limit = float("nan")
+        self._last_columns: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ setup
+    def reset(self, seed: int | np.random.SeedSequence | None = None) -> float:
+        """Lay the substrate and base plate; return theta of layer 0 (K)."""
+        cfg, p, r = self.cfg, self.cfg.process, self.cfg.resolution
+        self._rng = np.random.default_rng(seed)
+        dx = r.dx
+        ncol = int(round(p.track_length / dx))
+        nsub = int(round(p.substrate_height / dx))
+        parts = ParticleSet(dx=dx, h=r.h, z0=-nsub * dx)
+        cols = np.arange(ncol)
+        base_iz = np.arange(-r.base_rows, 0)
+        sub_iz = np.arange(nsub)
+        parts.add(np.repeat(cols, base_iz.size), np.tile(base_iz, ncol), FIXED, -1,
+                  float(enthalpy(p.base_plate_temperature, self.mat)), cfg.material.density)
+        parts.add(np.repeat(cols, nsub), np.tile(sub_iz, ncol), SOLID, -1,
+                  float(enthalpy(p.ambient_temperature, self.mat)), cfg.material.density)
+        parts.rebuild()
+        self.particles = parts
+        self.layer = 0
+        self.time = 0.0
+        self._update_dt()
+        update_properties(parts.H, parts.kind, self.mat, parts.T, parts.k)
+        self._last_columns = np.ones(ncol, dtype=bool)
+        self.theta = surface_temperature(parts.T, parts.col_ptr, parts.kind, self._last_columns)
+        return self.theta
+
+    def _update_dt(self) -> None:
+        parts, cfg = self.particles, self.cfg
+        row_over_mass = parts.max_row_sum_over_mass()
+        t_min = min(cfg.process.ambient_temperature, cfg.process.base_plate_temperature)
+        limit = min(diffusion_dt_limit(row_over_mass, cfg.material, t_min),
+                    laser_dt_limit(cfg.laser.beam_radius, cfg.process.scan_speed))
+        self._dt_limit = limit
+        seg = cfg.process.segment_time
+        forced = cfg.resolution.dt
+        if forced is not None:
+            if forced <= 0 or not math.isfinite(forced):
+                raise ValueError(f"forced dt={forced} s must be positive and finite")
+            if cfg.resolution.check_stability and forced > limit:
+                raise StabilityError(
+                    f"forced time step dt = {forced:.4e} s exceeds the explicit stability "
+                    f"limit {limit:.4e} s (ratio {forced / limit:.2f}); lower dt or set "
+                    "check_stability=False to run anyway under the divergence guard"
+                )
+            n_seg = max(1, int(round(seg / forced)))
+        else:
+            n_seg = max(1, math.ceil(seg / (cfg.resolution.dt_safety * limit)))
+        self.n_seg_steps = n_seg
+        self.dt = seg / n_seg
+        self.n_cool_steps = max(1, int(round(cfg.process.cooling_time / self.dt)))
+        self.trace_stride = max(1, int(round(cfg.resolution.trace_every / self.dt)))
+
+    @property
+    def dt_limit(self) -> float:
+        """Explicit stability limit (s) of the current particle set."""
+        return self._dt_limit
+
+    @property
+    def n_layers(self) -> int:
+        return self.geometry.n_layers
+
+    @property
+    def done(self) -> bool:
+        return self.layer >= self.n_layers
+
+    def next_mask(self) -> np.ndarray:
+        """Laser-on set of the layer to print next (all False once the part is done)."""
+        if self.done:
+            return np.zeros(self.cfg.process.n_controls, dtype=bool)
+        return self.geometry.mask(self.layer).copy()
+
+    # ---------------------------------------------------------------- one layer
+    def print_layer(self, power: np.ndarray) -> LayerResult:
+        """Deposit powder, scan with ``power`` (W, shape (N,)), cool, measure.
+
+        Power where the laser is off is set to 0. Raises ``ValueError`` on a
+        profile of the wrong shape or with non-finite values (state untouched)
+        and :class:`StabilityError` if the run diverges.
+        """
+        if self.particles is None:
+            raise RuntimeError("call reset() before print_layer()")
+        if self.done:
+            raise RuntimeError(f"all {self.n_layers} layers are printed; call reset()")
+        cfg, p = self.cfg, self.cfg.process
+        power = np.asarray(power, dtype=np.float64)
+        if power.shape != (p.n_controls,):
+            raise ValueError(f"power must have shape ({p.n_controls},), got {power.shape}")
+        if not np.all(np.isfinite(power)):
+            raise ValueError("power contains non-finite values")
+        if np.any(power < 0):
+            raise ValueError("power must be non-negative")
+        mask = self.geometry.mask(self.layer)
+        applied = np.where(mask, power, 0.0)
+        theta = self.theta
+        timings = {}
+
+        # 1. powder
+        t0 = time.perf_counter()
+        parts = self.particles
+        e_start = float(np.dot(parts.mass[parts.kind != FIXED], parts.H[parts.kind != FIXED]))
+        rows = layer_rows(self._rng, parts.col_x, p.track_length, cfg.powder, parts.dx)
+        top_iz = parts.iz[parts.top_idx]
+        new_ix = np.repeat(np.arange(rows.size), rows)
+        new_iz = np.concatenate([top_iz[c] + 1 + np.arange(rows[c]) for c in range(rows.size)])
+        h_powder = float(enthalpy(p.ambient_temperature, self.mat))
+        parts.add(new_ix, new_iz, POWDER, self.layer, h_powder, cfg.material.density)
+        e_powder = h_powder * cfg.material.density * parts.dx ** 2 * new_ix.size
+        parts.rebuild()
+        self._update_dt()
+        timings["powder"] = time.perf_counter() - t0
+
+        # 2. scan
+        t0 = time.perf_counter()
+        n_trace = (p.n_controls * self.n_seg_steps + self.n_cool_steps) // self.trace_stride + 2
+        trace = np.zeros((n_trace, 5))
+        tpos = 0
+        energy = np.zeros(3)
+        depth = np.zeros(p.n_controls)
+        length = np.zeros(p.n_controls)
+        peak = np.zeros(p.n_controls)
+        step = 0
+        seg_t = p.segment_time
+        for i in range(p.n_controls):
+            q = cfg.laser.line_power(applied[i])
+            tpos, step = self._advance(self.n_seg_steps, i * seg_t, i * seg_t * p.scan_speed, q,
+                                       step, trace, tpos, energy)
+            d, l, tp = melt_pool_sample(parts.H, self.mat, parts.ix, parts.iz, parts.kind)
+            depth[i], length[i], peak[i] = d * parts.dx, l * parts.dx, tp
+        update_properties(parts.H, parts.kind, self.mat, parts.T, parts.k)
+        cols = parts.column_of_segment(p.track_length, p.n_controls)
+        columns = mask[cols] if mask.any() else self._last_columns
+        t_end_scan = surface_temperature(parts.T, parts.col_ptr, parts.kind, columns)
+        timings["scan"] = time.perf_counter() - t0
+
+        # 3. cool
+        t0 = time.perf_counter()
+        tpos, step = self._advance(self.n_cool_steps, p.scan_time, p.track_length, 0.0, step,
+                                   trace, tpos, energy)
+        timings["cool"] = time.perf_counter() - t0
+
+        # 4. measure
+        t0 = time.perf_counter()
+        update_properties(parts.H, parts.kind, self.mat, parts.T, parts.k)
+        self._last_columns = columns
+        self.theta = surface_temperature(parts.T, parts.col_ptr, parts.kind, columns)
+        free = parts.kind != FIXED
+        e_end = float(np.dot(parts.mass[free], parts.H[free]))
+        e_expected = float(np.sum([cfg.laser.line_power(u) for u in applied]) * seg_t)
+        balance = {
+            "laser_input": float(energy[0]),
+            "laser_expected": e_expected,
+            "surface_losses": float(energy[1]),
+            "base_plate": float(energy[2]),
+            "powder_added": e_powder,
+            "internal_change": e_end - e_start,
+        }
+        residual = (balance["internal_change"] - e_powder) - (e_expected - energy[1] - energy[2])
+        balance["residual"] = float(residual)
+        balance["relative_residual"] = float(abs(residual) / e_expected) if e_expected > 0 else \
+            float(abs(residual) / max(abs(e_start), 1e-300))
+        trace = trace[:tpos].copy()
+        trace[:, 1:3] *= parts.dx
+        timings["measure"] = time.perf_counter() - t0
+        timings["total"] = sum(timings.values())
+        result = LayerResult(
+            layer=self.layer, mask=mask.copy(), power=applied, depth=depth, length=length,
+            peak_temperature=peak, theta=theta, surface_temperature_end_of_scan=t_end_scan,
+            theta_next=self.theta, trace=trace, energy_balance=balance, timings=timings,
+            n_particles=parts.n, n_steps=step, dt=self.dt,
+        )
+        self.layer += 1
+        self.time += p.scan_time + p.cooling_time
+        return result
+
+    def _advance(self, n_steps, t0, x0, line_power, step, trace, tpos, energy):
+        parts, cfg = self.particles, self.cfg
+        t_amb = cfg.process.ambient_temperature
+        t_lo = min(t_amb, cfg.process.base_plate_temperature) - _COLD_SLACK
+        status, bad, gstep, tpos = advance(
+            parts.H, parts.T, parts.k, parts.kind, parts.mass, parts.z, parts.ix, parts.iz,
+            parts.indptr, parts.indices, parts.G, parts.fixed_idx, parts.top_idx, parts.col_x,
+            parts.col_ptr, self.mat, self.dt, n_steps, t0, x0, cfg.process.scan_speed,
+            line_power, cfg.laser.beam_radius, cfg.laser.extinction, parts.dx,
+            cfg.material.emissivity, cfg.material.h_convection, t_amb, self.trace_stride,
+            step, trace, tpos, t_lo, T_CAP, _CHECK_EVERY, energy)
+        if status != OK:
+            what = {NONFINITE: "a non-finite temperature (K)",
+                    TOO_COLD: f"temperature (K) below the coldest boundary minus {_COLD_SLACK} K",
+                    TOO_HOT: f"temperature (K) above the model's cap {T_CAP} K"}[status]
+            msg = divergence_message(gstep, t0 + (gstep - step) * self.dt, self.dt,
+                                     self._dt_limit, bad, parts.x[bad], parts.z[bad],
+                                     float(parts.T[bad]), what)
+            raise StabilityError(f"layer {self.layer}: {msg}")
+        return tpos, gstep
+
+    # ------------------------------------------------------------------- views
+    def field(self) -> dict:
+        """Current field on the lattice: ix, iz (int), x, z (m), T (K), fof (-), kind."""
+        parts = self.particles
+        update_properties(parts.H, parts.kind, self.mat, parts.T, parts.k)
+        fof = np.array([fraction_of_fluid(h, self.mat) for h in parts.H])
+        return {"ix": parts.ix.copy(), "iz": parts.iz.copy(), "x": parts.x.copy(),
+                "z": parts.z.copy(), "T": parts.T.copy(), "fof": fof, "kind": parts.kind.copy()}

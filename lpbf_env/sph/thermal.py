@@ -1,0 +1,239 @@
+"""Thermal equations of the plant: enthalpy, conduction, laser source, surface losses.
+
+Every function here is a Numba kernel over plain arrays (struct-of-arrays
+particle state, see :mod:`.particles`); time integration lives in
+:mod:`.integrator`.
+
+Enthalpy formulation
+--------------------
+The state of a particle is its specific enthalpy H (J/kg), measured from the
+reference temperature T_ref (the ambient). With cp(T) = cp0 + cp1 T,
+
+    h(T) = cp0 (T - T_ref) + cp1 / 2 (T^2 - T_ref^2)      (sensible part)
+    H(T) = h(T)                                  T <= T_s
+    H    = H_s + (H_l - H_s) (T - T_s) / (T_l - T_s)   T_s < T < T_l  (mushy)
+    H(T) = h(T) + L                              T >= T_l
+
+with H_s = h(T_s), H_l = h(T_l) + L. The inverse T(H) is explicit on each
+branch and the fraction of fluid is clamp((H - H_s) / (H_l - H_s), 0, 1). Because
+H (not T) is integrated, a step can never jump over the latent heat: a particle
+crossing the melting interval absorbs all of L whatever the step.
+
+Conduction (Cleary and Monaghan 1999, J. Comput. Phys. 148:227), written
+pairwise so that energy is conserved to round-off:
+
+    m_i dH_i/dt = sum_j G_ij * 4 k_i k_j / (k_i + k_j) * (T_j - T_i),
+    G_ij = -V_i V_j (r_ij . grad_i W_ij) / (r_ij^2 + 0.01 h^2)   (symmetric, >= 0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from ..config import STEFAN_BOLTZMANN, MaterialConfig
+from .kernels import wendland_dwdr
+
+SOLID, POWDER, FIXED = 0, 1, 2
+"""Particle kinds: part or substrate, loose powder, fixed base-plate particle."""
+
+# Layout of the material array passed to the kernels.
+_K0, _K1, _CP0, _CP1, _TREF, _TS, _TL, _HS, _HL, _LAT, _PRATIO = range(11)
+
+
+def material_array(mat: MaterialConfig, t_ref: float) -> np.ndarray:
+    """Pack the material into the float64 array the kernels read."""
+    def h(T: float) -> float:
+        return mat.cp0 * (T - t_ref) + 0.5 * mat.cp1 * (T * T - t_ref * t_ref)
+
+    hs = h(mat.solidus)
+    hl = h(mat.liquidus) + mat.latent_heat
+    if mat.liquidus <= mat.solidus:
+        raise ValueError("liquidus must lie above solidus (the mushy interval must be non-empty)")
+    return np.array(
+        [mat.k0, mat.k1, mat.cp0, mat.cp1, t_ref, mat.solidus, mat.liquidus, hs, hl,
+         mat.latent_heat, mat.powder_conductivity_ratio],
+        dtype=np.float64,
+    )
+
+
+@nb.njit(cache=True)
+def _sensible_inverse(h, m):
+    # Solve cp1/2 T^2 + cp0 T = h + cp0 T_ref + cp1/2 T_ref^2 in the cancellation-free
+    # form T = 2C / (cp0 + sqrt(cp0^2 + 2 cp1 C)), valid also for cp1 = 0.
+    tr = m[_TREF]
+    c = h + m[_CP0] * tr + 0.5 * m[_CP1] * tr * tr
+    return 2.0 * c / (m[_CP0] + math.sqrt(m[_CP0] * m[_CP0] + 2.0 * m[_CP1] * c))
+
+
+@nb.njit(cache=True)
+def temperature(H, m):
+    """Temperature (K) of specific enthalpy ``H`` (J/kg)."""
+    if H <= m[_HS]:
+        return _sensible_inverse(H, m)
+    if H < m[_HL]:
+        return m[_TS] + (m[_TL] - m[_TS]) * (H - m[_HS]) / (m[_HL] - m[_HS])
+    return _sensible_inverse(H - m[_LAT], m)
+
+
+@nb.njit(cache=True)
+def enthalpy(T, m):
+    """Specific enthalpy (J/kg) at temperature ``T`` (K)."""
+    tr = m[_TREF]
+    if T <= m[_TS]:
+        return m[_CP0] * (T - tr) + 0.5 * m[_CP1] * (T * T - tr * tr)
+    if T < m[_TL]:
+        return m[_HS] + (m[_HL] - m[_HS]) * (T - m[_TS]) / (m[_TL] - m[_TS])
+    return m[_CP0] * (T - tr) + 0.5 * m[_CP1] * (T * T - tr * tr) + m[_LAT]
+
+
+@nb.njit(cache=True)
+def fraction_of_fluid(H, m):
+    """Fraction of fluid (-) of specific enthalpy ``H`` (J/kg)."""
+    f = (H - m[_HS]) / (m[_HL] - m[_HS])
+    return min(1.0, max(0.0, f))
+
+
+@nb.njit(cache=True, parallel=True)
+def update_properties(H, kind, m, T, k):
+    """T (K) and conductivity k (W/(m K)) from H. Loose powder that starts to
+    melt (H above the solidus enthalpy) bonds to its neighbours through liquid
+    bridges and becomes part of the solid for good (kind POWDER -> SOLID)."""
+    for i in nb.prange(H.shape[0]):
+        Ti = temperature(H[i], m)
+        T[i] = Ti
+        ki = m[_K0] + m[_K1] * Ti
+        if kind[i] == POWDER:
+            if H[i] > m[_HS]:
+                kind[i] = SOLID
+            else:
+                ki *= m[_PRATIO]
+        k[i] = ki
+
+
+@nb.njit(cache=True, parallel=True)
+def pair_coefficients(x, z, vol, indptr, indices, h):
+    """G_ij (m^2 per metre of out-of-plane length, times 1/m^2 of the kernel term)
+    of the conduction operator for every CSR entry, symmetric and non-negative."""
+    G = np.empty(indices.shape[0], dtype=np.float64)
+    eta2 = 0.01 * h * h
+    for i in nb.prange(x.shape[0]):
+        for p in range(indptr[i], indptr[i + 1]):
+            j = indices[p]
+            dx = x[i] - x[j]
+            dz = z[i] - z[j]
+            r2 = dx * dx + dz * dz
+            r = math.sqrt(r2)
+            # r_ij . grad_i W_ij = r dW/dr
+            G[p] = -vol[i] * vol[j] * r * wendland_dwdr(r, h) / (r2 + eta2)
+    return G
+
+
+@nb.njit(cache=True, parallel=True)
+def conduction_update(indptr, indices, G, T, k, mass, kind, dt, H):
+    """Forward-Euler conduction update of H (J/kg) for every non-fixed particle."""
+    for i in nb.prange(H.shape[0]):
+        if kind[i] == FIXED:
+            continue
+        ki = k[i]
+        Ti = T[i]
+        acc = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            j = indices[p]
+            kj = k[j]
+            acc += G[p] * (ki * kj / (ki + kj)) * (T[j] - Ti)
+        H[i] += dt * 4.0 * acc / mass[i]
+
+
+@nb.njit(cache=True)
+def fixed_boundary_power(fixed_idx, indptr, indices, G, T, k):
+    """Power (W/m) flowing from the free particles into the fixed base plate."""
+    total = 0.0
+    for q in range(fixed_idx.shape[0]):
+        i = fixed_idx[q]
+        ki = k[i]
+        Ti = T[i]
+        for p in range(indptr[i], indptr[i + 1]):
+            j = indices[p]
+            kj = k[j]
+            total += 4.0 * G[p] * (ki * kj / (ki + kj)) * (T[j] - Ti)
+    return total
+
+
+@nb.njit(cache=True)
+def laser_deposit(x_laser, line_power, beam_radius, beta, dx, col_x, col_ptr, z, kind, mass,
+                  dt, H):
+    """Deposit the Beer-Lambert Gaussian source for one step; returns the power (W/m).
+
+    Column c (centre col_x[c], width dx) receives the exact fraction of the
+    Gaussian exp(-2 (x - x_laser)^2 / R^2) that falls on its width,
+    (erf(sqrt2 (x_c + dx/2 - x_l) / R) - erf(sqrt2 (x_c - dx/2 - x_l) / R)) / 2.
+    Down the column, the particle whose top face lies s below the free surface
+    (the top of the column) receives the Beer-Lambert integral over its cell,
+    exp(-beta s) - exp(-beta (s + dx)), renormalised over the column so that the
+    column absorbs all of its share. The deposited power therefore equals
+    ``line_power`` whenever the beam lies more than 3R inside the track; near the
+    ends of the track the part of the beam that misses the part is lost (and
+    the returned power says so).
+    """
+    if line_power <= 0.0:
+        return 0.0
+    ncol = col_x.shape[0]
+    reach = 3.0 * beam_radius
+    # columns are sorted by x: bisect the illuminated range [x_l - 3R, x_l + 3R]
+    lo, hi = 0, ncol
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if col_x[mid] < x_laser - reach:
+            lo = mid + 1
+        else:
+            hi = mid
+    c_lo = lo
+    lo, hi = c_lo, ncol
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if col_x[mid] <= x_laser + reach:
+            lo = mid + 1
+        else:
+            hi = mid
+    c_hi = lo
+    s2 = math.sqrt(2.0) / beam_radius
+    total = 0.0
+    for c in range(c_lo, c_hi):
+        gx = 0.5 * (math.erf(s2 * (col_x[c] + 0.5 * dx - x_laser))
+                    - math.erf(s2 * (col_x[c] - 0.5 * dx - x_laser)))
+        top = col_ptr[c + 1] - 1
+        ztop = z[top]
+        # column depth reached by the source; 1 - exp(-40) of the share is above it
+        bottom = top
+        while (bottom > col_ptr[c] and kind[bottom - 1] != FIXED
+               and beta * (ztop - z[bottom - 1]) <= 40.0):
+            bottom -= 1
+        norm = 1.0 - math.exp(-beta * (ztop - z[bottom] + dx))
+        q = line_power * gx / norm
+        for p in range(top, bottom - 1, -1):
+            s = ztop - z[p]
+            H[p] += dt * q * (math.exp(-beta * s) - math.exp(-beta * (s + dx))) / mass[p]
+        total += line_power * gx
+    return total
+
+
+@nb.njit(cache=True)
+def surface_losses(top_idx, T, mass, width, emissivity, h_conv, t_amb, dt, H):
+    """Radiation and convection from the top particle of every column; returns W/m lost."""
+    total = 0.0
+    sb = 5.670374419e-8  # W/(m^2 K^4), CODATA 2018
+    ta4 = t_amb ** 4
+    for q in range(top_idx.shape[0]):
+        i = top_idx[q]
+        Ti = T[i]
+        flux = h_conv * (Ti - t_amb) + emissivity * sb * (Ti ** 4 - ta4)
+        p = flux * width
+        H[i] -= dt * p / mass[i]
+        total += p
+    return total
+
+
+assert abs(STEFAN_BOLTZMANN - 5.670374419e-8) < 1e-20  # keep the kernel's literal in step
