@@ -770,7 +770,8 @@ def plot_validation(
     axes[1].plot(idx, meas_l * 1e6, color="k", lw=1.2, label="plant (simulated)")
     axes[1].plot(idx, pred[:, 1] * 1e6, color="C1", lw=1.2, ls="--", label="LPV model (predicted)")
     axes[1].set_ylabel("length [um]")
-    axes[2].step(idx, power, where="post", color="C0", lw=1.2)
+    # Sample i is the state at the END of segment i, so u^i is drawn over (i - 1, i].
+    axes[2].step(idx, power, where="pre", color="C0", lw=1.2)
     axes[2].set_ylabel("power [W]")
     axes[2].set_xlabel("sample index across layers [-]")
     n = sub.n_controls

@@ -583,7 +583,9 @@ class LPVMPCAgent(BaseAgent):
         )
         problem = cp.Problem(cp.Minimize(objective), constraints)
         # DPP: re-solving only re-fills parameters, no re-canonicalisation per layer.
-        assert problem.is_dpp(), "the MPC problem must be DPP-compliant"
+        # (An explicit check rather than ``assert``, which ``python -O`` would strip.)
+        if not problem.is_dpp():
+            raise RuntimeError("the MPC problem must be DPP-compliant")
         self._cp = cp
         self._problem = problem
         self._var_v = v

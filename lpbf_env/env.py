@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import warnings
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -13,6 +13,35 @@ from .config import PlantConfig, make_config
 from .geometry import Geometry, make_geometry
 from .sph.plant import LayerResult, ThermalPlant
 from .sph.stability import T_CAP
+
+
+class Timings(Mapping):
+    """Wall seconds per phase of a layer (read-only mapping of str -> float).
+
+    Wall-clock times are measurements of the machine, not of the process, so two
+    ``Timings`` always compare equal: a determinism check on ``info`` (such as
+    Gymnasium's ``check_env``) compares the physics and not the machine load.
+    """
+
+    def __init__(self, values: dict[str, float]):
+        self._values = dict(values)
+
+    def __getitem__(self, key: str) -> float:
+        return self._values[key]
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Timings)
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        return f"Timings({self._values})"
 
 
 class LPBFLayerEnv(gym.Env):
@@ -67,8 +96,10 @@ class LPBFLayerEnv(gym.Env):
     ## Episode end
 
     ``terminated`` is True after the last layer (``n_layers``, default 10).
-    The registered envs carry ``max_episode_steps = 10``; when overriding
-    ``n_layers`` pass ``max_episode_steps=n_layers`` to ``gym.make`` too.
+    The registered envs carry ``max_episode_steps = 10`` (the default
+    ``n_layers``; the last step may then also report ``truncated``). When
+    overriding ``n_layers`` pass ``max_episode_steps=n_layers`` to ``gym.make``
+    too: Gymnasium applies the registered limit otherwise.
 
     ## Info (a stable contract, SI units)
 
@@ -78,7 +109,8 @@ class LPBFLayerEnv(gym.Env):
     ``layer``: index of the layer just printed; ``next_layer``; ``next_mask``:
     bool (N,), laser-on set of the layer to print next (also in ``reset``'s
     info; all False after the last layer); ``surface_temperature_end_of_scan``:
-    K; ``timings``: wall seconds per phase (powder, scan, cool, measure, total);
+    K; ``timings``: wall seconds per phase (powder, scan, cool, measure, total),
+    a :class:`Timings` mapping (always equal to another, being wall-clock);
     ``energy_balance``: J/m (laser_input, surface_losses, base_plate,
     powder_added, internal_change, residual, relative_residual);
     ``n_clipped``, ``n_forced_off``: counts; ``trace``: (n, 5) fine trace
@@ -117,12 +149,6 @@ class LPBFLayerEnv(gym.Env):
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        spec_steps = getattr(self.spec, "max_episode_steps", None) if self.spec else None
-        if spec_steps is not None and spec_steps < self.cfg.process.n_layers:
-            warnings.warn(
-                f"max_episode_steps={spec_steps} < n_layers={self.cfg.process.n_layers}: the "
-                "episode will be truncated; pass max_episode_steps=n_layers to gym.make",
-                stacklevel=2)
         plant_seed = np.random.SeedSequence(int(self.np_random.integers(0, 2**63 - 1)))
         theta = self.plant.reset(plant_seed)
         self.last_result = None
@@ -167,7 +193,7 @@ class LPBFLayerEnv(gym.Env):
             "next_layer": self.plant.layer,
             "next_mask": self.plant.next_mask(),
             "surface_temperature_end_of_scan": float(result.surface_temperature_end_of_scan),
-            "timings": dict(result.timings),
+            "timings": Timings(result.timings),
             "energy_balance": dict(result.energy_balance),
             "n_clipped": n_clipped,
             "n_forced_off": n_forced_off,

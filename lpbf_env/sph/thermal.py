@@ -98,15 +98,15 @@ def fraction_of_fluid(H, m):
 
 @nb.njit(cache=True, parallel=True)
 def update_properties(H, kind, m, T, k):
-    """T (K) and conductivity k (W/(m K)) from H. Loose powder that starts to
-    melt (H above the solidus enthalpy) bonds to its neighbours through liquid
-    bridges and becomes part of the solid for good (kind POWDER -> SOLID)."""
+    """T (K) and conductivity k (W/(m K)) from H. Loose powder conducts with the
+    powder ratio until it is fully molten (H at or above the liquidus enthalpy);
+    then it is part of the solid for good (kind POWDER -> SOLID)."""
     for i in nb.prange(H.shape[0]):
         Ti = temperature(H[i], m)
         T[i] = Ti
         ki = m[_K0] + m[_K1] * Ti
         if kind[i] == POWDER:
-            if H[i] > m[_HS]:
+            if H[i] >= m[_HL]:
                 kind[i] = SOLID
             else:
                 ki *= m[_PRATIO]

@@ -1,0 +1,51 @@
+"""The thermal kernels against analytic solutions (errors are printed: pytest -s)."""
+
+import numpy as np
+import pytest
+
+from lpbf_env.config import make_config
+from lpbf_env.sph import verification as v
+from lpbf_env.sph.plant import ThermalPlant
+
+
+def test_conduction_1d_below_one_percent_and_converges():
+    errors = {dx: v.conduction_1d(dx=dx)["error"] for dx in (14e-6, 7e-6, 3.5e-6)}
+    print("1D transient conduction, max error / (T_w - T_0):", errors)
+    assert errors[7e-6] < 0.01
+    assert errors[3.5e-6] < errors[7e-6] < errors[14e-6]
+
+
+def test_rosenthal_isotherm_depth_within_five_percent():
+    r = v.rosenthal_2d(dx=7e-6)
+    print(f"Rosenthal 2D: isotherm depth {r['depth'] * 1e6:.2f} um, exact "
+          f"{r['depth_exact'] * 1e6:.2f} um, error {r['error']:.2%}")
+    assert r["error"] < 0.05
+    assert 20e-6 < r["depth_exact"] < 80e-6  # a depth resolved by several particles
+
+
+def test_stefan_front_within_three_percent():
+    for dx in (14e-6, 7e-6):
+        r = v.stefan_melting(dx=dx)
+        print(f"Stefan dx={dx * 1e6:.0f} um: front {r['front'] * 1e6:.2f} um, exact "
+              f"{r['front_exact'] * 1e6:.2f} um, error {r['error']:.2%}")
+        assert r["error"] < 0.03
+
+
+def test_stefan_lambda_root():
+    # a value from the closed form in the small-St limit: lambda ~ sqrt(St / 2)
+    lam = v.stefan_lambda(1e-4)
+    assert lam == pytest.approx(np.sqrt(1e-4 / 2), rel=1e-3)
+
+
+def test_energy_balance_closes_per_layer():
+    plant = ThermalPlant(make_config(dx=10e-6, n_layers=3))
+    plant.reset(0)
+    for u in (100.0, 150.0, 125.0):
+        r = plant.print_layer(np.full(40, u))
+        b = r.energy_balance
+        print(f"layer {r.layer}: relative residual {b['relative_residual']:.2e}")
+        assert b["relative_residual"] < 0.005
+        # the source deposits absorptivity x power except where the beam overhangs
+        # the track ends (at most half the beam at each end: 2 x R/2 of 2 mm)
+        assert 0.97 < b["laser_input"] / b["laser_expected"] <= 1.0 + 1e-9
+        assert b["base_plate"] > 0 and b["surface_losses"] > 0
