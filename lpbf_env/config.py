@@ -3,21 +3,22 @@
 How the 2D plane is read
 ------------------------
 The plant is a vertical slice (x along the scan track, z up) through the beam
-centreline, of unit thickness (1 m) in the out-of-plane direction y. That
-direction is taken as homogeneous, so the Gaussian beam acts like a line of
-infinite extent in y: the slice receives, per metre of out-of-plane length, the
-absorbed power
+centreline. The part is read as a thin wall, one track wide (width w), standing
+in loose powder: the out-of-plane direction y is the wall's thickness, across
+which temperature is taken as uniform, and which exchanges no heat with the
+surrounding powder. The beam I(r) = 2 P / (pi R^2) exp(-2 r^2 / R^2) puts on the
+wall the fraction erf(sqrt 2) = 0.954 of its power that falls within |y| < R,
+spread over the thickness w, with the beam's Gaussian profile along x:
 
-    q' = absorptivity * P * sqrt(2 / pi) / R      [W/m]
+    q' = absorptivity * P * erf(sqrt 2) / w          [W per metre of thickness]
 
-which is the integral over x of the beam intensity on its centreline,
-I(x, y=0) = 2 P / (pi R^2) exp(-2 x^2 / R^2). Every extensive quantity of the
-plant (mass, energy, power, heat loss) is therefore per metre of out-of-plane
-length: kg/m, J/m, W/m. Temperatures, depths and lengths are ordinary K and m.
-Without out-of-plane conduction a 2D pool is not a 3D pool at the same power;
-the one calibrated parameter of the plant (the Beer-Lambert extinction
-coefficient, :class:`LaserConfig.extinction`) absorbs that difference, see
-``docs/calibration.md``.
+so every extensive quantity of the plant (mass, energy, power, heat loss) is
+per metre of wall thickness: kg/m, J/m, W/m; temperatures, depths and lengths
+are ordinary K and m. The alternative reading of PHYSICS.md, a slab infinitely
+extended in y under a line source q' = A P sqrt(2/pi) / R, is available as
+``slice_model="line"``. Without out-of-plane conduction a 2D pool is not a 3D
+pool at the same power; the wall width and the Beer-Lambert extinction are
+the plant's calibrated parameters, see ``docs/calibration.md``.
 
 Overrides
 ---------
@@ -107,17 +108,28 @@ class LaserConfig:
     Attributes (SI):
         beam_radius: R, m (paper: 40 um).
         absorptivity: fraction of the beam power absorbed (paper: 0.27).
-        extinction: beta, 1/m. The one calibrated parameter of the plant: set so
-            that the first layer at 125 W has a mean depth within 20-40 um and the
-            30 um target is reachable within 100-150 W over all ten layers
-            (``scripts/calibrate.py``, ``docs/calibration.md``).
+        extinction: beta, 1/m (penetration depth 1/beta = 6.5 um). Calibrated
+            together with ``wall_width`` (``scripts/calibrate.py``,
+            ``docs/calibration.md``): first layer at 125 W with a mean depth in
+            20-40 um, a melt pool at 100 W in every layer, the 30 um target
+            within 100-150 W once the part has warmed up.
+        slice_model: how the 2D slice receives the beam (see the module
+            docstring): ``"wall"`` (default), the slice is a wall of width
+            ``wall_width`` receiving the part of the beam that falls on it,
+            q' = A P erf(sqrt 2) / w; or ``"line"``, the infinite line source
+            q' = A P sqrt(2/pi) / R (PHYSICS.md). The line reading puts 1.6 x more
+            energy into the slice than a beam-wide wall and drives the part to
+            the solidus within ten layers (theta 1700 K at 125 W, against the
+            paper's 293-1340 K).
+        wall_width: w, m. Calibrated to 72 um, 0.9 x the beam diameter, within the
+            range of single-track widths of 304L at these parameters.
     """
 
     beam_radius: float = 40e-6
     absorptivity: float = 0.27
-    extinction: float = 1.0 / 12e-6
+    extinction: float = 1.0 / 6.5e-6
     slice_model: str = "wall"
-    wall_width: float | None = None
+    wall_width: float | None = 72e-6
 
     def __post_init__(self) -> None:
         if self.slice_model not in ("wall", "line"):
@@ -151,6 +163,9 @@ class ProcessConfig:
             powder, and the gas temperature for radiation and convection (293 K).
         base_plate_temperature: K, Dirichlet temperature of the base plate under
             the substrate (held by three rows of fixed particles).
+        layer_thickness: m, rise of the recoater between layers (t_L). The paper
+            gives the grain size (40 um), not the layer thickness; 25 um makes the
+            30 um target the usual "melt the layer and part of the one below".
         n_layers: number of printed layers (10).
         geometry: ``"brick"``, ``"overhang"`` or a user mask, see :mod:`lpbf_env.geometry`.
         target_depth: m, the melt pool depth reference (30 um).
@@ -165,6 +180,7 @@ class ProcessConfig:
     power_max: float = 150.0
     ambient_temperature: float = 293.0
     base_plate_temperature: float = 293.0
+    layer_thickness: float = 25e-6
     n_layers: int = 10
     geometry: Any = "brick"
     target_depth: float = 30e-6
@@ -192,17 +208,17 @@ class PowderConfig:
     ``model="packing"``: each layer is a seeded random monolayer of circular
     grains of diameter ``grain_diameter`` laid on the track by random sequential
     placement (gaps between neighbouring grains drawn from an exponential law
-    whose mean gives a linear coverage ``coverage``). Because particles of the
-    thermal fidelity do not move, the loose bed cannot consolidate when it
-    melts; the grains' solid area is therefore redistributed over a running
-    window of one grain diameter into a consolidated-equivalent layer: column by
-    column, the number of SPH particle rows is the local solid height divided by
-    dx (rounded). The layer has the metal the grains have (mean thickness about
-    coverage x pi/4 x grain_diameter, ~27 um for 40 um grains), and the
-    melt pool depth keeps the paper's meaning (bounding box of fully molten
-    metal) in every fidelity. Powder particles conduct with
-    ``MaterialConfig.powder_conductivity_ratio`` x k(T) until their fraction of
-    fluid reaches 1 once, after which they are part of the solid part.
+    whose mean gives a linear coverage ``coverage``), levelled by the recoater
+    at a plane that rises by ``ProcessConfig.layer_thickness`` per layer.
+    Because particles of the thermal fidelity do not move, the loose bed cannot
+    consolidate when it melts; the metal of the grains in the gap above each
+    column (local solid fraction, smoothed over one grain diameter, times the
+    gap) is therefore laid as a consolidated-equivalent stack of SPH particle
+    rows (see :mod:`lpbf_env.sph.powder`). The melt pool depth thus keeps the
+    paper's meaning (bounding box of fully molten metal) in every fidelity.
+    Powder particles conduct with ``MaterialConfig.powder_conductivity_ratio``
+    x k(T) towards anything that is not molten, until their fraction of fluid
+    reaches 1 once, after which they are part of the solid part.
 
     Attributes:
         model: ``"packing"`` (the only model of the thermal fidelity).

@@ -111,8 +111,9 @@ class LPBFLayerEnv(gym.Env):
     info; all False after the last layer); ``surface_temperature_end_of_scan``:
     K; ``timings``: wall seconds per phase (powder, scan, cool, measure, total),
     a :class:`Timings` mapping (always equal to another, being wall-clock);
-    ``energy_balance``: J/m (laser_input, surface_losses, base_plate,
-    powder_added, internal_change, residual, relative_residual);
+    ``energy_balance``: J/m (laser_input, laser_expected, beam_off_part,
+    surface_losses, base_plate, powder_added, internal_change, residual,
+    relative_residual = |residual| / laser_input);
     ``n_clipped``, ``n_forced_off``: counts; ``trace``: (n, 5) fine trace
     (t s, depth m, length m, peak temperature K, beam x m); ``reward_terms``.
 

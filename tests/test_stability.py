@@ -37,7 +37,17 @@ def test_forced_step_above_limit_diverges_and_is_caught():
     msg = str(exc.value)
     # the message names the step, the limit and the particle
     assert "at step" in msg and "stability limit" in msg and "particle" in msg
-    assert np.isfinite(plant.particles.T).all() or "non-finite" in msg
+
+
+def test_env_raises_instead_of_returning_nan():
+    import gymnasium as gym
+
+    limit = _limit()
+    env = gym.make("LPBF-Brick-v0", dx=14e-6, n_layers=1, dt=4 * limit, check_stability=False,
+                   max_episode_steps=1)
+    env.reset(seed=0)
+    with pytest.raises(StabilityError, match="diverged"):
+        env.step(np.full(40, 150.0))
 
 
 def test_forced_step_just_below_limit_runs():

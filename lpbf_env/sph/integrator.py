@@ -69,8 +69,8 @@ def advance(H, T, k, kind, mass, z, ix, iz, indptr, indices, G, fixed_idx, top_i
             status, bad = _check(T, kind, t_lo, t_hi)
             if status != OK:
                 return status, bad, gstep, trace_pos
-        energy[2] += dt * fixed_boundary_power(fixed_idx, indptr, indices, G, T, k)
-        conduction_update(indptr, indices, G, T, k, mass, kind, dt, H)
+        energy[2] += dt * fixed_boundary_power(fixed_idx, indptr, indices, G, T, k, kind, mat)
+        conduction_update(indptr, indices, G, T, k, mass, kind, mat, dt, H)
         xl = x_laser0 + speed * (s + 0.5) * dt
         energy[0] += dt * laser_deposit(xl, line_power, beam_radius, beta, dx, col_x, col_ptr,
                                         z, kind, mass, dt, H)

@@ -134,6 +134,7 @@ class ThermalPlant:
         self.particles = parts
         self.layer = 0
         self.time = 0.0
+        self.recoat_level = 0.0  # z (m) of the recoater plane; the substrate top is z = 0
         self._update_dt()
         update_properties(parts.H, parts.kind, self.mat, parts.T, parts.k)
         self._last_columns = np.ones(ncol, dtype=bool)
@@ -214,8 +215,10 @@ class ThermalPlant:
         t0 = time.perf_counter()
         parts = self.particles
         e_start = float(np.dot(parts.mass[parts.kind != FIXED], parts.H[parts.kind != FIXED]))
-        rows = layer_rows(self._rng, parts.col_x, p.track_length, cfg.powder, parts.dx)
+        self.recoat_level += p.layer_thickness
         top_iz = parts.iz[parts.top_idx]
+        gap = self.recoat_level - (parts.z[parts.top_idx] + 0.5 * parts.dx)
+        rows = layer_rows(self._rng, parts.col_x, gap, p.track_length, cfg.powder, parts.dx)
         new_ix = np.repeat(np.arange(rows.size), rows)
         new_iz = np.concatenate([top_iz[c] + 1 + np.arange(rows[c]) for c in range(rows.size)])
         h_powder = float(enthalpy(p.ambient_temperature, self.mat))
@@ -270,10 +273,12 @@ class ThermalPlant:
             "powder_added": e_powder,
             "internal_change": e_end - e_start,
         }
-        residual = (balance["internal_change"] - e_powder) - (e_expected - energy[1] - energy[2])
+        # the part of the beam beyond the ends of the track never enters the part
+        balance["beam_off_part"] = e_expected - float(energy[0])
+        residual = (balance["internal_change"] - e_powder) - (energy[0] - energy[1] - energy[2])
         balance["residual"] = float(residual)
-        balance["relative_residual"] = float(abs(residual) / e_expected) if e_expected > 0 else \
-            float(abs(residual) / max(abs(e_start), 1e-300))
+        scale = energy[0] if energy[0] > 0 else max(abs(e_start), 1e-300)
+        balance["relative_residual"] = float(abs(residual) / scale)
         trace = trace[:tpos].copy()
         trace[:, 1:3] *= parts.dx
         timings["measure"] = time.perf_counter() - t0

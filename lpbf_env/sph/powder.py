@@ -1,21 +1,26 @@
 """Powder layers: a seeded random packing of circular grains, consolidated-equivalent.
 
 The thermal fidelity keeps particles fixed, so a loose bed of 40 um grains
-could never consolidate and would put 40 um of powder inside every melt pool
-bounding box. Instead each layer is built as follows (see
+could never consolidate and would put the height of the loose bed inside every
+melt pool bounding box. Instead each layer is built as follows (see
 :class:`lpbf_env.config.PowderConfig`):
 
-1. grains of diameter D are laid along the track by random sequential placement,
-   with gaps drawn from an exponential law of mean D (1 / coverage - 1);
-2. the solid height of the grains above each lattice column (the chord of every
-   grain through that column) is averaged over a running window of one grain
-   diameter, which is the metal a column holds once the grains melt and level;
-3. that height divided by dx, rounded, is the number of powder particle rows
-   added on top of the column.
+1. the recoater levels the bed at a plane that rises by the layer thickness
+   t_L every layer; the gap above a column is the distance from its top face
+   to that plane (zero where the part stands above it);
+2. grains of diameter D are laid along the track by random sequential placement,
+   with gaps between grains drawn from an exponential law of mean
+   D (1 / coverage - 1); the solid fraction of the bed above each lattice
+   column, phi_c, is the chord of the grains through that column over D,
+   averaged over a running window of one grain diameter (mean about
+   coverage * pi / 4);
+3. the column receives round(phi_c * gap / dx) rows of powder particles: the
+   metal of the grains in the gap, consolidated (the melt pool depth then keeps
+   the paper's meaning, the height of fully molten metal, in every fidelity).
 
-The layer thus carries the metal of the grains (mean height about
-coverage * pi / 4 * D) and its thickness varies from column to column with the
-random packing; the particles conduct as a loose bed until they melt.
+Low columns receive more powder than high ones, so the surface stays level as
+on a real machine, and in the steady state each layer adds t_L of metal (the
+gap settles at t_L / phi). The particles conduct as a loose bed until they melt.
 """
 
 from __future__ import annotations
@@ -37,12 +42,12 @@ def grain_centres(rng: np.random.Generator, track_length: float, cfg: PowderConf
     return np.asarray(centres)
 
 
-def solid_height(col_x: np.ndarray, centres: np.ndarray, cfg: PowderConfig,
-                 dx: float) -> np.ndarray:
-    """Consolidated-equivalent metal height (m) above each column."""
+def solid_fraction(col_x: np.ndarray, centres: np.ndarray, cfg: PowderConfig,
+                   dx: float) -> np.ndarray:
+    """Solid fraction (-) of the monolayer above each column, smoothed over one grain."""
     r = 0.5 * cfg.grain_diameter
     dxg = col_x[:, None] - centres[None, :]
-    chord = 2.0 * np.sqrt(np.clip(r * r - dxg * dxg, 0.0, None)).sum(axis=1)
+    chord = 2.0 * np.sqrt(np.clip(r * r - dxg * dxg, 0.0, None)).sum(axis=1) / cfg.grain_diameter
     half = max(0, int(round(0.5 * cfg.smoothing_window / dx)))
     if half == 0:
         return chord
@@ -52,9 +57,10 @@ def solid_height(col_x: np.ndarray, centres: np.ndarray, cfg: PowderConfig,
     return np.convolve(padded, kernel, mode="valid")
 
 
-def layer_rows(rng: np.random.Generator, col_x: np.ndarray, track_length: float,
-               cfg: PowderConfig, dx: float) -> np.ndarray:
-    """Number of powder particle rows (int, >= 1) to add on top of every column."""
+def layer_rows(rng: np.random.Generator, col_x: np.ndarray, gap: np.ndarray,
+               track_length: float, cfg: PowderConfig, dx: float) -> np.ndarray:
+    """Number of powder particle rows (int, >= 0) to add on top of every column,
+    given the gap (m) between each column's top face and the recoat plane."""
     centres = grain_centres(rng, track_length, cfg)
-    rows = np.rint(solid_height(col_x, centres, cfg, dx) / dx).astype(np.int64)
-    return np.maximum(rows, 1)
+    phi = solid_fraction(col_x, centres, cfg, dx)
+    return np.rint(phi * np.maximum(gap, 0.0) / dx).astype(np.int64)

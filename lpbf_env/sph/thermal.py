@@ -99,14 +99,15 @@ def fraction_of_fluid(H, m):
 @nb.njit(cache=True, parallel=True)
 def update_properties(H, kind, m, T, k):
     """T (K) and conductivity k (W/(m K)) from H. Loose powder conducts with the
-    powder ratio until it is fully molten (H at or above the liquidus enthalpy);
-    then it is part of the solid for good (kind POWDER -> SOLID)."""
+    powder ratio until it starts to melt (H above the solidus enthalpy): the
+    liquid bridges bond it to its neighbours (liquid-phase sintering) and it is
+    part of the solid for good (kind POWDER -> SOLID)."""
     for i in nb.prange(H.shape[0]):
         Ti = temperature(H[i], m)
         T[i] = Ti
         ki = m[_K0] + m[_K1] * Ti
         if kind[i] == POWDER:
-            if H[i] >= m[_HL]:
+            if H[i] > m[_HS]:
                 kind[i] = SOLID
             else:
                 ki *= m[_PRATIO]
@@ -131,24 +132,40 @@ def pair_coefficients(x, z, vol, indptr, indices, h):
     return G
 
 
+@nb.njit(cache=True, inline="always")
+def pair_conductivity(ki, kj, Ti, Tj, powder_i, powder_j, m):
+    """Half the harmonic mean k_i k_j / (k_i + k_j), W/(m K), of a pair.
+
+    The loose bed's low conductivity applies between powder and anything that
+    is not molten; where one side of a powder pair holds liquid (T above the
+    solidus) the melt wets the grain and the pair conducts with the bulk
+    values. Symmetric in (i, j), so the pairwise fluxes still cancel.
+    """
+    if (powder_i or powder_j) and (Ti > m[_TS] or Tj > m[_TS]):
+        ki = m[_K0] + m[_K1] * Ti
+        kj = m[_K0] + m[_K1] * Tj
+    return ki * kj / (ki + kj)
+
+
 @nb.njit(cache=True, parallel=True)
-def conduction_update(indptr, indices, G, T, k, mass, kind, dt, H):
+def conduction_update(indptr, indices, G, T, k, mass, kind, m, dt, H):
     """Forward-Euler conduction update of H (J/kg) for every non-fixed particle."""
     for i in nb.prange(H.shape[0]):
         if kind[i] == FIXED:
             continue
         ki = k[i]
         Ti = T[i]
+        pi = kind[i] == POWDER
         acc = 0.0
         for p in range(indptr[i], indptr[i + 1]):
             j = indices[p]
-            kj = k[j]
-            acc += G[p] * (ki * kj / (ki + kj)) * (T[j] - Ti)
+            acc += G[p] * pair_conductivity(ki, k[j], Ti, T[j], pi, kind[j] == POWDER, m) \
+                * (T[j] - Ti)
         H[i] += dt * 4.0 * acc / mass[i]
 
 
 @nb.njit(cache=True)
-def fixed_boundary_power(fixed_idx, indptr, indices, G, T, k):
+def fixed_boundary_power(fixed_idx, indptr, indices, G, T, k, kind, m):
     """Power (W/m) flowing from the free particles into the fixed base plate."""
     total = 0.0
     for q in range(fixed_idx.shape[0]):
@@ -157,8 +174,8 @@ def fixed_boundary_power(fixed_idx, indptr, indices, G, T, k):
         Ti = T[i]
         for p in range(indptr[i], indptr[i + 1]):
             j = indices[p]
-            kj = k[j]
-            total += 4.0 * G[p] * (ki * kj / (ki + kj)) * (T[j] - Ti)
+            total += 4.0 * G[p] * pair_conductivity(ki, k[j], Ti, T[j], False,
+                                                    kind[j] == POWDER, m) * (T[j] - Ti)
     return total
 
 
