@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) scripts/demo.py --out runs
+	$(PY) scripts/demo.py --out runs/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -408,7 +408,10 @@ class LPVModel:
 
     @classmethod
     def fit(
-        cls, dataset: IdentificationData, metadata: Mapping[str, Any] | None = None
+        cls,
+        dataset: IdentificationData,
+        metadata: Mapping[str, Any] | None = None,
+        bins: int | None = None,
     ) -> LPVModel:
         """One least-squares model per layer of ``dataset``, sorted by theta.
 
@@ -416,12 +419,23 @@ class LPVModel:
         which starts from the same ambient state) cannot be told apart by the
         interpolation, so their data are pooled into one least squares.
 
+        With ``bins`` the other layers are pooled too, into ``bins`` groups of
+        equal count along theta (quantiles), one least squares per group at the
+        group's mean theta. A single layer holds 40 noisy samples of a plant whose
+        depth moves in steps of dx, so per-layer fits scatter from one theta to
+        the next (a gain can even change sign); pooling trades that variance for
+        a coarser theta grid.
+
         :param dataset: identification traces.
         :param metadata: extra provenance merged over the data set's metadata.
+        :param bins: None for the paper's one model per layer, else the number of
+            theta groups of the layers that do not share a theta.
         :return: the fitted :class:`LPVModel`.
         """
         if dataset.n_layers == 0:
             raise ValueError("empty identification data set")
+        if bins is not None:
+            return cls._fit_binned(dataset, metadata, int(bins))
         thetas, inverse = np.unique(dataset.theta, return_inverse=True)
         A = np.empty((thetas.size, 2, 2))
         B = np.empty((thetas.size, 2))
@@ -445,6 +459,46 @@ class LPVModel:
         }
         meta.update(metadata or {})
         model = cls(thetas, A, B, c, meta)
+        model.metadata["training_rmse"] = model.rmse(dataset)
+        return model
+
+    @classmethod
+    def _fit_binned(cls, dataset: IdentificationData, metadata: Mapping[str, Any] | None,
+                    bins: int) -> LPVModel:
+        if bins < 1:
+            raise ValueError(f"bins={bins} must be at least 1")
+        values, counts = np.unique(dataset.theta, return_counts=True)
+        shared = np.isin(dataset.theta, values[counts > 1])
+        groups = [np.flatnonzero(dataset.theta == v) for v in values[counts > 1]]
+        rest = np.flatnonzero(~shared)
+        if rest.size:
+            order = rest[np.argsort(dataset.theta[rest], kind="stable")]
+            groups += [g for g in np.array_split(order, min(bins, rest.size)) if g.size]
+        thetas = np.array([dataset.theta[g].mean() for g in groups])
+        order = np.argsort(thetas)
+        A = np.empty((len(groups), 2, 2))
+        B = np.empty((len(groups), 2))
+        c = np.empty((len(groups), 2))
+        for out, g in enumerate(order):
+            rows = groups[g]
+            A[out], B[out], c[out] = _fit_layers(
+                [dataset.states(k) for k in rows], [dataset.power[k] for k in rows]
+            )
+        meta = {
+            "source": dict(dataset.metadata),
+            "n_layers": dataset.n_layers,
+            "n_points": int(len(groups)),
+            "n_controls": dataset.n_controls,
+            "fidelity": dataset.metadata.get("fidelity"),
+            "dx": dataset.metadata.get("dx"),
+            "seeds": dataset.metadata.get("seeds"),
+            "code_version": code_version(),
+            "date": utc_now(),
+            "method": f"least squares pooled over {bins} theta quantile groups "
+            "(plus layers of equal theta), x^0 = 0",
+        }
+        meta.update(metadata or {})
+        model = cls(thetas[order], A, B, c, meta)
         model.metadata["training_rmse"] = model.rmse(dataset)
         return model
 
@@ -634,6 +688,14 @@ def _run_print(job: tuple[int, np.random.SeedSequence, dict[str, Any]]) -> dict[
         env.close()
 
 
+def _single_thread_worker() -> None:
+    # one Numba thread per worker process: two processes x two threads would
+    # oversubscribe the cores and run slower than either alone
+    import numba
+
+    numba.set_num_threads(1)
+
+
 def generate_dataset(
     n_prints: int,
     seed: int,
@@ -673,7 +735,8 @@ def generate_dataset(
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")
-            with ctx.Pool(processes=min(processes, n_prints)) as pool:
+            with ctx.Pool(processes=min(processes, n_prints),
+                          initializer=_single_thread_worker) as pool:
                 for res in pool.imap(_run_print, jobs, chunksize=1):
                     results.append(res)
                     bar.update(1)

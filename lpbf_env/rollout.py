@@ -71,7 +71,7 @@ class EpisodeRecord:
             arrays[f"trace_{i}"] = info["trace"]
         meta = {"label": self.label, "scan_time": self.scan_time,
                 "cooling_time": self.cooling_time,
-                "timings": [i["timings"] for i in self.infos],
+                "timings": [dict(i["timings"]) for i in self.infos],
                 "energy_balance": [i["energy_balance"] for i in self.infos]}
         arrays["metadata"] = np.array(json.dumps(meta))
         path = os.fspath(path)

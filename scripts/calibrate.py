@@ -75,7 +75,8 @@ def main() -> None:
         rows.append(res)
         d100, d125, di = (np.array(res[k]["depth_um"]) for k in ("open_100", "open_125",
                                                                   "integral"))
-        print(f"w={w:5.0f} um 1/beta={pen:4.0f} um cov={cov:.2f} | 100 W min depth {d100.min():5.1f} | "
+        print(f"w={w:5.0f} um 1/beta={pen:4.1f} um cov={cov:.2f} | "
+              f"100 W min depth {d100.min():5.1f} | "
               f"125 W first {d125[0]:5.1f} last {d125[-1]:5.1f} | integral: |err| layers 4-10 "
               f"max {np.abs(di[3:] - dref * 1e6).max():5.1f} um, last {di[-1]:5.1f}, power "
               f"{min(res['integral']['power_W']):.0f}-{max(res['integral']['power_W']):.0f} W",

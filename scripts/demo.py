@@ -1,54 +1,36 @@
-"""The main job on its default scene: a 10-layer print of the brick, with figures.
+"""The main job on its default scene: the closed-loop LPV-MPC print of the brick.
 
-    python scripts/demo.py --out runs
+    python scripts/demo.py --out runs/demo
 
-Writes to ``--out``: ``open_loop_125W_timeseries.png`` (power, depth with the
-30 um reference, length and melt pool temperature over all layers, last layer
-zoomed), ``layer_averages.png`` (layer averages of depth, length, end-of-scan
-surface temperature and power), ``open_loop_125W.npz`` (all traces) and
-``summary.json``.
+Prints the paper's 10-layer brick on the thermal plant at dx = 7 um twice, once
+under the LPV-MPC controller with the shipped identified model (30 um target)
+and once open loop at 125 W (the heat build-up reference), and writes the
+paper's figures to ``--out``: ``timeseries_mpc.png``,
+``timeseries_open_loop.png``, ``layer_averages.png``, plus the traces and
+``summary.json``. See ``scripts/run_mpc.py`` for the other scenes.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
-import gymnasium as gym
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import lpbf_env  # noqa: F401  (registers the envs)
-from agents.open_loop import OpenLoopAgent
-from lpbf_env.plots import plot_layer_averages, plot_time_series
-from lpbf_env.rollout import run_episode
+from run_mpc import print_table, run  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--out", default="runs")
-    ap.add_argument("--geometry", default="brick", choices=["brick", "overhang"])
+    ap.add_argument("--out", default="runs/demo")
     ap.add_argument("--dx", type=float, default=7e-6, help="particle spacing, m")
-    ap.add_argument("--n-layers", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    env_id = "LPBF-Brick-v0" if args.geometry == "brick" else "LPBF-Overhang-v0"
-    env = gym.make(env_id, dx=args.dx, n_layers=args.n_layers, max_episode_steps=args.n_layers)
-    target = env.unwrapped.cfg.process.target_depth
-
-    rec = run_episode(env, OpenLoopAgent(125.0), seed=args.seed, label="open loop 125 W")
-    rec.save(out / "open_loop_125W.npz")
-    plot_time_series(rec, out / "open_loop_125W_timeseries.png", target)
-    plot_layer_averages([rec], out / "layer_averages.png", target)
-    summary = rec.summary()
-    (out / "summary.json").write_text(json.dumps([summary], indent=1))
-    print(f"{'layer':>5} {'theta K':>8} {'depth um':>9} {'length um':>10} {'surf T K':>9}")
-    for i in range(rec.n_layers):
-        print(f"{i + 1:5d} {summary['theta_K'][i]:8.0f} {summary['mean_depth_m'][i] * 1e6:9.1f} "
-              f"{summary['mean_length_m'][i] * 1e6:10.1f} "
-              f"{summary['surface_end_of_scan_K'][i]:9.0f}")
-    print(f"plant wall time {summary['wall_s']:.1f} s; figures in {out}/")
+    summary = run("brick", args.dx, "thermal", "cvxpy", None, args.seed, 10, 30e-6, out)
+    print_table(summary)
+    print(f"figures and summary in {out}/")
 
 
 if __name__ == "__main__":
