@@ -24,11 +24,9 @@ def field_grid(field: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
 def field_image(field: dict, dx: float, title: str = "", width_px: int = 960) -> np.ndarray:
     """RGB uint8 image (H, W, 3) of the temperature field with the fof = 1 outline."""
     T, F, ix, iz = field_grid(field)
-    z_lo = (iz.min()) * dx
-    extent = (0.0, T.shape[1] * dx * 1e3, z_lo * 1e3, (iz.max() + 1) * dx * 1e3)
-    # z in the field dict is relative to the substrate top; shift the image accordingly
-    z_shift = float(field["z"].min() - (iz.min() + 0.5) * dx) * 1e3
-    extent = (extent[0], extent[1], extent[2] + z_shift, extent[3] + z_shift)
+    z0 = float(field["z"][0] - (field["iz"][0] + 0.5) * dx)  # z of the lattice origin, m
+    extent = (0.0, T.shape[1] * dx * 1e3, (z0 + iz.min() * dx) * 1e3,
+              (z0 + (iz.max() + 1) * dx) * 1e3)
     fig, ax = plt.subplots(figsize=(width_px / 100, 3.0), dpi=100)
     im = ax.imshow(T, origin="lower", extent=extent, aspect="auto", cmap="inferno",
                    vmin=293.0, vmax=max(2000.0, float(np.nanmax(T))))

@@ -241,7 +241,7 @@ def laser_deposit(x_laser, line_power, beam_radius, beta, dx, col_x, col_ptr, z,
 def surface_losses(top_idx, T, mass, width, emissivity, h_conv, t_amb, dt, H):
     """Radiation and convection from the top particle of every column; returns W/m lost."""
     total = 0.0
-    sb = 5.670374419e-8  # W/(m^2 K^4), CODATA 2018
+    sb = STEFAN_BOLTZMANN  # a module global: Numba freezes it as a constant
     ta4 = t_amb ** 4
     for q in range(top_idx.shape[0]):
         i = top_idx[q]
@@ -252,5 +252,3 @@ def surface_losses(top_idx, T, mass, width, emissivity, h_conv, t_amb, dt, H):
         total += p
     return total
 
-
-assert abs(STEFAN_BOLTZMANN - 5.670374419e-8) < 1e-20  # keep the kernel's literal in step
