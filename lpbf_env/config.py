@@ -118,9 +118,9 @@ class LaserConfig:
             ``wall_width`` receiving the part of the beam that falls on it,
             q' = A P erf(sqrt 2) / w; or ``"line"``, the infinite line source
             q' = A P sqrt(2/pi) / R (PHYSICS.md). The line reading puts 1.6 x more
-            energy into the slice than a beam-wide wall and drives the part to
-            the solidus within ten layers (theta 1700 K at 125 W, against the
-            paper's 293-1340 K).
+            energy into the slice than the calibrated wall: at 150 W the depth
+            reaches 77 um and theta 1652 K by layer 10, and 30 um cannot be
+            held within 100-150 W (docs/calibration.md).
         wall_width: w, m. Calibrated to 72 um, 0.9 x the beam diameter, within the
             range of single-track widths of 304L at these parameters.
     """

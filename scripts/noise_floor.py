@@ -36,7 +36,8 @@ def main() -> None:
     d = np.array(depths)
     res = {"power_W": args.power, "dx": args.dx, "seeds": args.seeds,
            "layer_mean_depth_um": d.round(3).tolist(),
-           "mean_um": d.mean(axis=0).round(3).tolist(), "std_um": d.std(axis=0, ddof=1).round(3).tolist()}
+           "mean_um": d.mean(axis=0).round(3).tolist(),
+           "std_um": d.std(axis=0, ddof=1).round(3).tolist()}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1))
     print(f"{'layer':>5} {'mean depth um':>14} {'std across seeds um':>20}")
