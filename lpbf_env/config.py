@@ -30,7 +30,6 @@ every field of every sub-configuration.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -358,12 +357,3 @@ def make_config(base: PlantConfig | None = None, **overrides: Any) -> PlantConfi
         if vals:
             top[section] = replace(top.get(section, getattr(cfg, section)), **vals)
     return replace(cfg, **top)
-
-
-def to_dict(cfg: PlantConfig) -> dict[str, Any]:
-    """Plain-dict view of a configuration (for metadata blocks in data files)."""
-    d = dataclasses.asdict(cfg)
-    g = d["process"]["geometry"]
-    if not isinstance(g, str):
-        d["process"]["geometry"] = "custom"
-    return d

@@ -73,10 +73,6 @@ class ParticleSet:
     def n(self) -> int:
         return int(self.x.shape[0])
 
-    @property
-    def n_free(self) -> int:
-        return int(np.count_nonzero(self.kind != FIXED))
-
     def add(self, ix: np.ndarray, iz: np.ndarray, kind: int, layer: int, H: float,
             density: float) -> None:
         """Append particles at lattice sites (ix, iz) with enthalpy H (J/kg)."""

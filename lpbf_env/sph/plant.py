@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -78,17 +78,6 @@ class LayerResult:
     def mean_length(self) -> float:
         """Mean length (m) over the laser-on segments."""
         return float(self.length[self.mask].mean()) if self.mask.any() else 0.0
-
-
-@dataclass
-class PrintResult:
-    """A whole print: the layers in order."""
-
-    layers: list[LayerResult] = field(default_factory=list)
-
-    def stack(self, name: str) -> np.ndarray:
-        """Stack a per-layer attribute, e.g. ``stack("depth")`` -> (n_layers, N)."""
-        return np.array([getattr(r, name) for r in self.layers])
 
 
 class ThermalPlant:
