@@ -434,37 +434,24 @@ class LPVModel:
         """
         if dataset.n_layers == 0:
             raise ValueError("empty identification data set")
-        if bins is not None:
-            return cls._fit_binned(dataset, metadata, int(bins))
-        thetas, inverse = np.unique(dataset.theta, return_inverse=True)
-        A = np.empty((thetas.size, 2, 2))
-        B = np.empty((thetas.size, 2))
-        c = np.empty((thetas.size, 2))
-        for g in range(thetas.size):
-            rows = np.flatnonzero(inverse == g)
-            A[g], B[g], c[g] = _fit_layers(
-                [dataset.states(k) for k in rows], [dataset.power[k] for k in rows]
-            )
-        meta = {
-            "source": dict(dataset.metadata),
-            "n_layers": dataset.n_layers,
-            "n_points": int(thetas.size),
-            "n_controls": dataset.n_controls,
-            "fidelity": dataset.metadata.get("fidelity"),
-            "dx": dataset.metadata.get("dx"),
-            "seeds": dataset.metadata.get("seeds"),
-            "code_version": code_version(),
-            "date": utc_now(),
-            "method": "per-layer least squares, x^0 = 0, layers of equal theta pooled",
-        }
-        meta.update(metadata or {})
-        model = cls(thetas, A, B, c, meta)
-        model.metadata["training_rmse"] = model.rmse(dataset)
-        return model
+        if bins is None:
+            groups = cls._equal_theta_groups(dataset)
+            method = "per-layer least squares, x^0 = 0, layers of equal theta pooled"
+        else:
+            groups = cls._quantile_groups(dataset, int(bins))
+            method = (f"least squares pooled over {int(bins)} theta quantile groups "
+                      "(plus layers of equal theta), x^0 = 0")
+        return cls._fit_groups(dataset, groups, method, metadata)
 
-    @classmethod
-    def _fit_binned(cls, dataset: IdentificationData, metadata: Mapping[str, Any] | None,
-                    bins: int) -> LPVModel:
+    @staticmethod
+    def _equal_theta_groups(dataset: IdentificationData) -> list[np.ndarray]:
+        """One group of layer indices per distinct theta."""
+        _, inverse = np.unique(dataset.theta, return_inverse=True)
+        return [np.flatnonzero(inverse == g) for g in range(inverse.max() + 1)]
+
+    @staticmethod
+    def _quantile_groups(dataset: IdentificationData, bins: int) -> list[np.ndarray]:
+        """Layers of a shared theta pooled, the others in ``bins`` equal-count groups."""
         if bins < 1:
             raise ValueError(f"bins={bins} must be at least 1")
         values, counts = np.unique(dataset.theta, return_counts=True)
@@ -474,6 +461,12 @@ class LPVModel:
         if rest.size:
             order = rest[np.argsort(dataset.theta[rest], kind="stable")]
             groups += [g for g in np.array_split(order, min(bins, rest.size)) if g.size]
+        return groups
+
+    @classmethod
+    def _fit_groups(cls, dataset: IdentificationData, groups: list[np.ndarray], method: str,
+                    metadata: Mapping[str, Any] | None) -> LPVModel:
+        """One least squares per group of layers, at the group's mean theta, sorted."""
         thetas = np.array([dataset.theta[g].mean() for g in groups])
         order = np.argsort(thetas)
         A = np.empty((len(groups), 2, 2))
@@ -487,15 +480,14 @@ class LPVModel:
         meta = {
             "source": dict(dataset.metadata),
             "n_layers": dataset.n_layers,
-            "n_points": int(len(groups)),
+            "n_points": len(groups),
             "n_controls": dataset.n_controls,
             "fidelity": dataset.metadata.get("fidelity"),
             "dx": dataset.metadata.get("dx"),
             "seeds": dataset.metadata.get("seeds"),
             "code_version": code_version(),
             "date": utc_now(),
-            "method": f"least squares pooled over {bins} theta quantile groups "
-            "(plus layers of equal theta), x^0 = 0",
+            "method": method,
         }
         meta.update(metadata or {})
         model = cls(thetas[order], A, B, c, meta)
