@@ -84,3 +84,16 @@ def advance(H, T, k, kind, mass, z, ix, iz, indptr, indices, G, fixed_idx, top_i
             trace[trace_pos, 4] = x_laser0 + speed * (s + 1) * dt
             trace_pos += 1
     return OK, -1, step0 + n_steps, trace_pos
+
+
+def advance_set(parts, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius, beta,
+                emissivity, h_conv, t_amb, trace_stride, step0, trace, trace_pos, t_lo, t_hi,
+                check_every, energy):
+    """:func:`advance` on the arrays of a :class:`.particles.ParticleSet` (same arguments
+    and return value, with the particle state and derived structures taken from ``parts``)."""
+    return advance(
+        parts.H, parts.T, parts.k, parts.kind, parts.mass, parts.z, parts.ix, parts.iz,
+        parts.indptr, parts.indices, parts.G, parts.fixed_idx, parts.top_idx, parts.col_x,
+        parts.col_ptr, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius, beta,
+        parts.dx, emissivity, h_conv, t_amb, trace_stride, step0, trace, trace_pos, t_lo, t_hi,
+        check_every, energy)

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..config import PlantConfig
 from ..geometry import Geometry, make_geometry
-from .integrator import NONFINITE, OK, TOO_COLD, TOO_HOT, advance
+from .integrator import NONFINITE, OK, TOO_COLD, TOO_HOT, advance_set
 from .melt_pool import melt_pool_sample, surface_temperature
 from .particles import ParticleSet
 from .powder import layer_rows
@@ -203,7 +203,8 @@ class ThermalPlant:
         # 1. powder
         t0 = time.perf_counter()
         parts = self.particles
-        e_start = float(np.dot(parts.mass[parts.kind != FIXED], parts.H[parts.kind != FIXED]))
+        free = parts.kind != FIXED
+        e_start = float(np.dot(parts.mass[free], parts.H[free]))
         self.recoat_level += p.layer_thickness
         top_iz = parts.iz[parts.top_idx]
         gap = self.recoat_level - (parts.z[parts.top_idx] + 0.5 * parts.dx)
@@ -286,13 +287,11 @@ class ThermalPlant:
         parts, cfg = self.particles, self.cfg
         t_amb = cfg.process.ambient_temperature
         t_lo = min(t_amb, cfg.process.base_plate_temperature) - _COLD_SLACK
-        status, bad, gstep, tpos = advance(
-            parts.H, parts.T, parts.k, parts.kind, parts.mass, parts.z, parts.ix, parts.iz,
-            parts.indptr, parts.indices, parts.G, parts.fixed_idx, parts.top_idx, parts.col_x,
-            parts.col_ptr, self.mat, self.dt, n_steps, t0, x0, cfg.process.scan_speed,
-            line_power, cfg.laser.beam_radius, cfg.laser.extinction, parts.dx,
-            cfg.material.emissivity, cfg.material.h_convection, t_amb, self.trace_stride,
-            step, trace, tpos, t_lo, T_CAP, _CHECK_EVERY, energy)
+        status, bad, gstep, tpos = advance_set(
+            parts, self.mat, self.dt, n_steps, t0, x0, cfg.process.scan_speed, line_power,
+            cfg.laser.beam_radius, cfg.laser.extinction, cfg.material.emissivity,
+            cfg.material.h_convection, t_amb, self.trace_stride, step, trace, tpos, t_lo, T_CAP,
+            _CHECK_EVERY, energy)
         if status != OK:
             what = {NONFINITE: "a non-finite temperature (K)",
                     TOO_COLD: f"temperature (K) below the coldest boundary minus {_COLD_SLACK} K",

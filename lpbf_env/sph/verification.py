@@ -28,7 +28,7 @@ import numpy as np
 from scipy import optimize, special
 
 from ..config import MaterialConfig
-from .integrator import OK, advance
+from .integrator import OK, advance_set
 from .particles import ParticleSet
 from .stability import T_CAP, diffusion_dt_limit
 from .thermal import FIXED, SOLID, enthalpy, fraction_of_fluid, material_array, update_properties
@@ -79,12 +79,10 @@ def run(parts: ParticleSet, mat: np.ndarray, material: MaterialConfig, dt: float
     trace = np.zeros((1, 5))
     chunks = [(s, 1) for s in range(n_steps)] if peak is not None else [(0, n_steps)]
     for s, n in chunks:
-        status, bad, _, _ = advance(
-            parts.H, parts.T, parts.k, parts.kind, parts.mass, parts.z, parts.ix, parts.iz,
-            parts.indptr, parts.indices, parts.G, parts.fixed_idx, parts.top_idx, parts.col_x,
-            parts.col_ptr, mat, dt, n, s * dt, x0 + speed * s * dt, speed, line_power,
-            beam_radius, beta, parts.dx, material.emissivity, material.h_convection, t_amb,
-            0, 0, trace, 0, 0.0, T_CAP, 16, energy)
+        status, bad, _, _ = advance_set(
+            parts, mat, dt, n, s * dt, x0 + speed * s * dt, speed, line_power, beam_radius,
+            beta, material.emissivity, material.h_convection, t_amb, 0, 0, trace, 0, 0.0,
+            T_CAP, 16, energy)
         if status != OK:
             raise RuntimeError(f"verification run diverged at particle {bad}")
         if peak is not None:
