@@ -216,8 +216,8 @@ class PowderConfig:
     rows (see :mod:`lpbf_env.sph.powder`). The melt pool depth thus keeps the
     paper's meaning (bounding box of fully molten metal) in every fidelity.
     Powder particles conduct with ``MaterialConfig.powder_conductivity_ratio``
-    x k(T) towards anything that is not molten, until their fraction of fluid
-    reaches 1 once, after which they are part of the solid part.
+    x k(T) towards anything that is not molten, until they start to melt (H
+    above the solidus enthalpy), after which they are part of the solid part.
 
     Attributes:
         model: ``"packing"`` (the only model of the thermal fidelity).
