@@ -13,12 +13,9 @@ paper's figures to ``--out``: ``timeseries_mpc.png``,
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from run_mpc import print_table, run  # noqa: E402
+from agents.evaluate import closed_loop_study, print_study_table
 
 
 def main() -> None:
@@ -28,8 +25,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     out = Path(args.out)
-    summary = run("brick", args.dx, "thermal", "cvxpy", None, args.seed, 10, 30e-6, out)
-    print_table(summary)
+    summary = closed_loop_study("brick", args.dx, "thermal", "cvxpy", None, args.seed, 10,
+                                30e-6, out)
+    print_study_table(summary)
     print(f"figures and summary in {out}/")
 
 
