@@ -10,8 +10,12 @@ check_env; and the surface-tension model: a molten grain on a wall stays on it
 with the pairwise force (and lifts off with the continuum surface force).
 """
 
+import copy
+
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
 
 from lpbf_env.config import make_config
 from lpbf_env.sph.dem import grain_particles
@@ -50,6 +54,78 @@ def test_metal_heights_of_a_lattice_are_its_heights():
     parts.add(np.repeat(np.arange(6), 5), np.tile(np.arange(5), 6), 0, -1, 0.0, 7900.0)
     parts.rebuild()
     np.testing.assert_allclose(parts.zm, parts.z, rtol=0, atol=1e-18)
+
+
+def _graph(parts):
+    """The conduction operator's pair coefficients as a sparse matrix, zeros (pairs
+    listed beyond the kernel support) dropped."""
+    g = sp.csr_matrix((parts.G, parts.indices, parts.indptr), shape=(parts.n, parts.n))
+    g.eliminate_zeros()
+    g.sort_indices()
+    return g
+
+
+def _assert_same_set(a, b):
+    for name in ("x", "z", "ix", "iz", "vol", "zm", "col_ptr", "top_idx", "fixed_idx"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    ga, gb = _graph(a), _graph(b)
+    np.testing.assert_array_equal(ga.indptr, gb.indptr)
+    np.testing.assert_array_equal(ga.indices, gb.indices)
+    np.testing.assert_array_equal(ga.data, gb.data)
+
+
+def _moving_block(seed=0):
+    """A 30 x 8 lattice block with a molten patch of 40 particles near its top."""
+    parts = MovingParticleSet(dx=10e-6, h=13e-6, z0=-80e-6)
+    parts.add(np.repeat(np.arange(30), 8), np.tile(np.arange(8), 30), 0, -1, 0.0, 7900.0)
+    parts.rebuild()
+    fluid = np.flatnonzero((parts.iz >= 5) & (parts.ix >= 10) & (parts.ix < 20))
+    parts.phase[fluid] = FLUID
+    parts.rebuild()
+    return parts, np.flatnonzero(parts.phase == FLUID), np.random.default_rng(seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_partial_list_update_equals_a_full_build(seed):
+    """Moving the molten patch (across columns and past neighbours in its column) and
+    changing its density, then updating only the rows within reach of it, gives the
+    particles, columns, metal heights and pair coefficients of a full rebuild, bit for
+    bit (entries beyond 2h, whose coefficient is zero, aside)."""
+    parts, fluid, rng = _moving_block(seed)
+    step = 0.6 * parts.dx
+    parts.x[fluid] += rng.uniform(-step, step, fluid.size)
+    parts.z[fluid] += rng.uniform(-step, step, fluid.size)
+    parts.rho[fluid] = 7900.0 * rng.uniform(0.98, 1.02, fluid.size)
+    reach = parts._list_radius() + step * np.sqrt(2.0)
+    tree = cKDTree(np.column_stack([parts.x[fluid], parts.z[fluid]]))
+    d, _ = tree.query(np.column_stack([parts.x, parts.z]), distance_upper_bound=reach)
+    dirty = np.flatnonzero(d <= reach)
+    assert dirty.size < parts.n  # the update is partial
+    full = copy.deepcopy(parts)
+    full.rebuild()
+    assert parts.refresh(dirty) is False  # no fallback: the dirty set held the reach
+    _assert_same_set(parts, full)
+
+
+def test_partial_list_update_falls_back_when_the_reach_is_short():
+    """A molten particle that moved next to particles outside the dirty set makes the
+    update rebuild everything (and still give the full build's lists)."""
+    parts, fluid, _ = _moving_block()
+    far = fluid[0]
+    parts.x[far] = 2.5 * parts.dx  # far from the patch, among clean particles
+    full = copy.deepcopy(parts)
+    full.rebuild()
+    assert parts.refresh(fluid) is True
+    _assert_same_set(parts, full)
+
+
+def test_printed_lists_equal_a_full_build(printed):
+    """After two printed layers of partial updates the particle set is what a full
+    rebuild of the same positions gives."""
+    plant, _ = printed
+    full = copy.deepcopy(plant.particles)
+    full.rebuild()
+    _assert_same_set(plant.particles, full)
 
 
 def test_layer_balance_mass_and_flow(printed):

@@ -37,10 +37,12 @@ still closes.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
 
+@lru_cache(maxsize=64)  # pure, and a lattice sum of a few thousand pairs
 def tension_per_strength(h_over_dx: float) -> float:
     """K = sigma / s (-) of the pair force on a flat lattice surface (spacing dx, kernel
     support 2h): the virial (Kirkwood-Buff) of the pairs across and along the surface,

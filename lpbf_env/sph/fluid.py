@@ -76,6 +76,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numba as nb
 import numpy as np
@@ -200,6 +201,7 @@ class FluidParams:
         return self.surface_tension + self.dsigma_dT * (T - self.surface_tension_temperature)
 
 
+@lru_cache(maxsize=64)  # pure; the flow packs its parameters once per call
 def lattice_gradient_constant(dx: float, h: float) -> float:
     """C_g = sum_j V_j (-dW/dr / r) z_ij^2 over the lattice neighbours of an interior
     particle: the SPH gradient of a linear field on the lattice is C_g times the

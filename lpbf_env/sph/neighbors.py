@@ -97,6 +97,123 @@ def csr_from_positions(x, z, radius):
     return indptr, indices
 
 
+@nb.njit(cache=True, parallel=True)
+def update_rows(x, z, radius, indptr, indices, payload, perm, dirty, moved):
+    """CSR lists after particles were permuted and some of them moved, searching only
+    the rows that can have changed.
+
+    ``perm`` maps new labels to old (the particles now at ``x``, ``z`` were
+    ``perm[i]`` in ``indptr``/``indices``); ``dirty`` (bool, new labels) marks the rows
+    to search again among all particles; the other rows keep their entries,
+    relabelled and sorted, each with its float ``payload`` entry (dirty rows get 0).
+    That is exact as long as no particle outside ``dirty`` has a ``moved`` particle
+    within ``radius`` (m), before or after the motion: the caller's dirty set is
+    everything within reach of what moved. Returns (indptr, indices, payload, ok);
+    ``ok`` is False when a moved particle's new row holds a clean particle, i.e.
+    the premise failed and the lists must be built from scratch.
+    """
+    n = x.shape[0]
+    inv = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        inv[perm[i]] = i
+    # cells over the dirty rows' bounding box plus the radius; only particles inside
+    # can be their neighbours
+    xmin = np.inf
+    xmax = -np.inf
+    zmin = np.inf
+    zmax = -np.inf
+    nd = 0
+    for i in range(n):
+        if dirty[i]:
+            nd += 1
+            xmin = min(xmin, x[i])
+            xmax = max(xmax, x[i])
+            zmin = min(zmin, z[i])
+            zmax = max(zmax, z[i])
+    cell = radius
+    xmin -= radius * 1.001
+    zmin -= radius * 1.001
+    xmax += radius
+    zmax += radius
+    nc = 0
+    for i in range(n):
+        if nd > 0 and xmin <= x[i] <= xmax and zmin <= z[i] <= zmax:
+            nc += 1
+    cand = np.empty(nc, dtype=np.int64)
+    c = 0
+    for i in range(n):
+        if nd > 0 and xmin <= x[i] <= xmax and zmin <= z[i] <= zmax:
+            cand[c] = i
+            c += 1
+    order, start, nx, nz = _cell_sort(x[cand], z[cand], cell, xmin, zmin)
+    for k in range(nc):  # cell order -> particle label
+        order[k] = cand[order[k]]
+    counts = np.empty(n, dtype=np.int64)
+    r2 = radius * radius
+    for i in nb.prange(n):
+        if not dirty[i]:
+            counts[i] = indptr[perm[i] + 1] - indptr[perm[i]]
+            continue
+        cx = int((x[i] - xmin) / cell)
+        cz = int((z[i] - zmin) / cell)
+        m = 0
+        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+            for az in range(max(cz - 1, 0), min(cz + 2, nz)):
+                b = ax * nz + az
+                for k in range(start[b], start[b + 1]):
+                    j = order[k]
+                    if j != i:
+                        dx = x[i] - x[j]
+                        dz = z[i] - z[j]
+                        if dx * dx + dz * dz < r2:
+                            m += 1
+        counts[i] = m
+    new_ptr = np.zeros(n + 1, dtype=np.int64)
+    new_ptr[1:] = np.cumsum(counts)
+    new_idx = np.empty(new_ptr[-1], dtype=np.int64)
+    new_pay = np.zeros(new_ptr[-1], dtype=np.float64)
+    bad = np.zeros(n, dtype=np.bool_)
+    for i in nb.prange(n):
+        p0 = new_ptr[i]
+        p1 = new_ptr[i + 1]
+        if not dirty[i]:
+            q = indptr[perm[i]]
+            for p in range(p0, p1):
+                new_idx[p] = inv[indices[q]]
+                new_pay[p] = payload[q]
+                q += 1
+            # insertion sort carrying the payload: rows are short, mostly in order
+            for a in range(p0 + 1, p1):
+                ka = new_idx[a]
+                va = new_pay[a]
+                b = a - 1
+                while b >= p0 and new_idx[b] > ka:
+                    new_idx[b + 1] = new_idx[b]
+                    new_pay[b + 1] = new_pay[b]
+                    b -= 1
+                new_idx[b + 1] = ka
+                new_pay[b + 1] = va
+            continue
+        cx = int((x[i] - xmin) / cell)
+        cz = int((z[i] - zmin) / cell)
+        p = p0
+        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+            for az in range(max(cz - 1, 0), min(cz + 2, nz)):
+                b = ax * nz + az
+                for k in range(start[b], start[b + 1]):
+                    j = order[k]
+                    if j != i:
+                        dx = x[i] - x[j]
+                        dz = z[i] - z[j]
+                        if dx * dx + dz * dz < r2:
+                            new_idx[p] = j
+                            p += 1
+                            if moved[i] and not dirty[j]:
+                                bad[i] = True
+        new_idx[p0:p1].sort()
+    return new_ptr, new_idx, new_pay, not np.any(bad)
+
+
 def build_csr(x: np.ndarray, z: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """Neighbours of every particle within ``radius`` (m), self excluded.
 

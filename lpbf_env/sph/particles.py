@@ -11,6 +11,7 @@ surface) is rebuilt only when particles are added.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -19,6 +20,7 @@ from .neighbors import build_csr
 from .thermal import FIXED, pair_coefficients
 
 
+@lru_cache(maxsize=64)  # a pure function of (dx, h); moving particle sets ask every step
 def lattice_laplacian_constant(dx: float, h: float) -> float:
     """C = sum_j V_j F_ij z_ij^2 over the lattice neighbours of an interior particle,
     F_ij = -(r_ij dW/dr) / (r_ij^2 + 0.01 h^2).
@@ -114,6 +116,10 @@ class ParticleSet:
         self.indptr, self.indices = build_csr(self.x, self.z, self._list_radius())
         self.G = pair_coefficients(self.x, self.z, self.vol, self.indptr, self.indices, self.h)
         self.G *= 1.0 / lattice_laplacian_constant(self.dx, self.h)
+        self._columns()
+
+    def _columns(self) -> None:
+        """Column pointers, centres, top particles and the base plate's particles."""
         cols, starts = np.unique(self.ix, return_index=True)
         if not np.array_equal(cols, np.arange(cols.size)):
             raise RuntimeError("every lattice column must hold at least one particle")

@@ -46,6 +46,7 @@ integrator runs serially or in threads with the same result bit for bit.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numba as nb
 import numpy as np
@@ -288,6 +289,7 @@ def flat_surface_profile(dx: float, h: float, depth_rows: int | None = None) -> 
     return out
 
 
+@lru_cache(maxsize=64)  # pure; the flow packs its parameters once per call
 def flat_surface_constant(dx: float, h: float, threshold: float = NORMAL_THRESHOLD) -> float:
     """S = sum over the rows of a flat lattice surface with reliable normals of
     |grad c| dx (-): the discrete integral of |grad c| across the surface."""

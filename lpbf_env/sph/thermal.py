@@ -114,22 +114,35 @@ def update_properties(H, kind, m, T, k):
         k[i] = ki
 
 
+@nb.njit(cache=True, inline="always")
+def _pair_coefficient(x, z, vol, i, j, h):
+    dx = x[i] - x[j]
+    dz = z[i] - z[j]
+    r2 = dx * dx + dz * dz
+    r = math.sqrt(r2)
+    # r_ij . grad_i W_ij = r dW/dr
+    return -vol[i] * vol[j] * r * wendland_dwdr(r, h) / (r2 + 0.01 * h * h)
+
+
 @nb.njit(cache=True, parallel=True)
 def pair_coefficients(x, z, vol, indptr, indices, h):
     """G_ij (m^2 per metre of out-of-plane length, times 1/m^2 of the kernel term)
     of the conduction operator for every CSR entry, symmetric and non-negative."""
     G = np.empty(indices.shape[0], dtype=np.float64)
-    eta2 = 0.01 * h * h
     for i in nb.prange(x.shape[0]):
         for p in range(indptr[i], indptr[i + 1]):
-            j = indices[p]
-            dx = x[i] - x[j]
-            dz = z[i] - z[j]
-            r2 = dx * dx + dz * dz
-            r = math.sqrt(r2)
-            # r_ij . grad_i W_ij = r dW/dr
-            G[p] = -vol[i] * vol[j] * r * wendland_dwdr(r, h) / (r2 + eta2)
+            G[p] = _pair_coefficient(x, z, vol, i, indices[p], h)
     return G
+
+
+@nb.njit(cache=True, parallel=True)
+def pair_coefficients_rows(x, z, vol, indptr, indices, h, rows, scale, G):
+    """:func:`pair_coefficients` times ``scale`` for the rows where ``rows`` is True,
+    in place in ``G`` (the other rows keep theirs)."""
+    for i in nb.prange(x.shape[0]):
+        if rows[i]:
+            for p in range(indptr[i], indptr[i + 1]):
+                G[p] = _pair_coefficient(x, z, vol, i, indices[p], h) * scale
 
 
 @nb.njit(cache=True, inline="always")

@@ -56,7 +56,7 @@ from scipy.spatial import cKDTree
 
 from ..config import PlantConfig
 from ..geometry import Geometry
-from .cells import DEFAULT_SKIN, two_largest_displacements
+from .cells import DEFAULT_SKIN
 from .dem import exposed_surface, grain_particles, settle_layer
 from .flow import (
     E_DAMPING,
@@ -69,11 +69,12 @@ from .flow import (
 )
 from .fluid import FLUID, WALL, FluidParams, elastic_energy
 from .kernels import SUPPORT
+from .neighbors import update_rows
 from .particles import ParticleSet, lattice_laplacian_constant
 from .plant import ThermalPlant
 from .powder import recoat_plane
 from .stability import StabilityError, check_sound_speed
-from .thermal import FIXED, POWDER, enthalpy, pair_coefficients, update_properties
+from .thermal import FIXED, POWDER, enthalpy, pair_coefficients_rows, update_properties
 
 _HS, _HL = 7, 8  # solidus and liquidus enthalpy in the material array (.thermal)
 
@@ -102,8 +103,6 @@ class MovingParticleSet(ParticleSet):
     rho: np.ndarray = field(default_factory=lambda: np.zeros(0))
     phase: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
     zm: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    x_ref: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    z_ref: np.ndarray = field(default_factory=lambda: np.zeros(0))
     n_columns: int = 0
 
     _MOVING = ("u", "w", "rho", "phase")
@@ -146,41 +145,51 @@ class MovingParticleSet(ParticleSet):
         return np.lexsort((self.z, self.ix))
 
     def _list_radius(self) -> float:
-        # Verlet lists (.cells): valid until two particles can have closed by the skin
+        # the flow's own Verlet radius (.cells), so that one reach covers both
         return SUPPORT * self.h + DEFAULT_SKIN * self.h
+
+    def _sort(self, derived: tuple[str, ...] = ()) -> np.ndarray:
+        """Bin and sort by (column, z) the particles' state and the ``derived``
+        per-particle arrays; returns the order (new label -> old label)."""
+        order = self._order()
+        for name in self._MOVING + derived:
+            setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
+        self._apply_order(order)
+        return order
 
     def rebuild(self) -> None:
         """Bin, sort by (column, z), and rebuild neighbours, coefficients and columns."""
-        order = self._order()
-        for name in self._MOVING:
-            setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
-        self._apply_order(order)
+        self._sort()
         self._volumes()
         self._derive()
-        self.x_ref = self.x.copy()
-        self.z_ref = self.z.copy()
         self._heights()
 
-    def refresh(self) -> bool:
-        """After particles moved: keep the order and the Verlet lists while they are
-        valid (no particle has changed column or overtaken another in its column, and
-        the two largest displacements since the build sum to at most the skin) and
-        recompute only what depends on positions (cells, volumes, pair coefficients,
-        metal heights); else :meth:`rebuild`. Returns True if it rebuilt."""
-        ix = np.clip(np.floor(self.x / self.dx), 0, self.n_columns - 1).astype(np.int32)
-        same_col = ix[1:] == ix[:-1]
-        ordered = np.array_equal(ix, self.ix) and not np.any(same_col
-                                                            & (self.z[1:] <= self.z[:-1]))
-        # the lists' own validity test (.cells.rebuild_if_needed)
-        moved = two_largest_displacements(self.x, self.z, self.x_ref, self.z_ref)
-        if not ordered or moved > DEFAULT_SKIN * self.h:
-            self.rebuild()
-            return True
-        self.iz = np.floor((self.z - self.z0) / self.dx).astype(np.int32)
+    def refresh(self, dirty: np.ndarray) -> bool:
+        """After the particles ``dirty`` (labels before the call) moved, or changed
+        density, and nothing else did: re-sort, and search neighbours and recompute
+        pair coefficients only in the rows of ``dirty``; the other rows are
+        relabelled (:func:`.neighbors.update_rows`). ``dirty`` must hold every particle
+        within the list radius of a moving one, before and after the motion; where a
+        moved particle's new row shows that it did not, everything is rebuilt.
+        Gives the lists a full build would, up to entries beyond the kernel support
+        (whose coefficient is zero). Returns True if it rebuilt everything."""
+        mask = np.zeros(self.n, dtype=bool)
+        mask[dirty] = True
+        order = self._sort(("T", "k"))
+        mask = mask[order]
         self._volumes()
-        self.G = pair_coefficients(self.x, self.z, self.vol, self.indptr, self.indices,
-                                   self.h)
-        self.G *= 1.0 / lattice_laplacian_constant(self.dx, self.h)
+        moved = mask & (self.phase == FLUID)
+        self.indptr, self.indices, self.G, ok = update_rows(
+            self.x, self.z, self._list_radius(), self.indptr, self.indices, self.G, order,
+            mask, moved)
+        if not ok:
+            self._derive()
+            self._heights()
+            return True
+        pair_coefficients_rows(self.x, self.z, self.vol, self.indptr, self.indices, self.h,
+                               mask, 1.0 / lattice_laplacian_constant(self.dx, self.h),
+                               self.G)
+        self._columns()
         self._heights()
         return False
 
@@ -366,7 +375,13 @@ class ThermoFluidPlant(ThermalPlant):
         liquid = fof > 0.0
         # a particle that solidified stops: its kinetic energy becomes heat
         stopped = (parts.phase == FLUID) & ~liquid
+        # a stopped particle's volume returns to m / rho0: its rows and its
+        # neighbours' change with it (their pair coefficients hold its volume)
+        resized = np.zeros(0, dtype=np.int64)
         if stopped.any():
+            s_idx = np.flatnonzero(stopped)
+            resized = np.concatenate([s_idx] + [parts.indices[parts.indptr[i]:parts.indptr[i + 1]]
+                                                for i in s_idx])
             # ... and so does its compression energy (it returns to rest density)
             e = 0.5 * (parts.u[stopped] ** 2 + parts.w[stopped] ** 2) + np.array(
                 [elastic_energy(r, self._fp) for r in parts.rho[stopped]])
@@ -379,6 +394,9 @@ class ThermoFluidPlant(ThermalPlant):
         parts.rho[joined] = self.params.density
         parts.phase[:] = np.where(liquid, FLUID, WALL)
         if not liquid.any():
+            if resized.size:  # the last liquid froze: its volumes still change
+                self._stats["list_rebuilds"] += int(parts.refresh(resized))
+                self._conduction_limit = self._stability_limit()
             return
         # the flow set: the liquid and everything it can reach within the step
         h = parts.h
@@ -426,7 +444,7 @@ class ThermoFluidPlant(ThermalPlant):
         s["flow_particles_max"] = max(s["flow_particles_max"], int(idx.size))
         t_mid = time.perf_counter()
         s["flow_wall_s"] += t_mid - t_wall
-        s["list_rebuilds"] += int(parts.refresh())
+        s["list_rebuilds"] += int(parts.refresh(np.union1d(idx, resized)))
         self._conduction_limit = self._stability_limit()
         s["rebuild_wall_s"] += time.perf_counter() - t_mid
 
