@@ -106,6 +106,21 @@ def test_square_patch_relaxes_to_laplace_disc():
     assert res["circularity"] < 0.03
 
 
+@pytest.mark.xfail(strict=True, reason="the pairwise force (the plant's surface model) holds "
+                   "the patch near its square shape and compresses it: measured circularity "
+                   "0.084 after 2 viscous times and 0.088 after 6 (the shape is locked), "
+                   "pressure 41.3 Pa against sigma/R = 1.77 Pa")
+def test_square_patch_relaxes_to_laplace_disc_pairwise():
+    """The same problem with the pairwise cohesion force (:mod:`lpbf_env.sph.cohesion`),
+    the plant's surface model, and its strength from the virial constant K: it does
+    not yet pass the issue's Laplace test."""
+    res = fv.laplace_square(surface_model="pairwise")
+    print(f"pairwise square: pressure {res['dp']:.3f} Pa vs sigma/R = {res['dp_exact']:.3f} Pa, "
+          f"circularity {res['circularity']:.3f}")
+    assert res["circularity"] < 0.03
+    assert res["error"] < 0.10
+
+
 @pytest.mark.parametrize("sign", [-1.0, 1.0])
 def test_thermocapillary_film_surface_speed_and_direction(sign):
     res = fv.thermocapillary_film(sign=sign, t_end_visc=6.0)

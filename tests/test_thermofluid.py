@@ -21,6 +21,7 @@ from lpbf_env.config import make_config
 from lpbf_env.sph.dem import grain_particles
 from lpbf_env.sph.flow import FlowState, run
 from lpbf_env.sph.fluid import FLUID, WALL, FluidParams
+from lpbf_env.sph.thermal import laser_deposit
 from lpbf_env.sph.thermofluid import MovingParticleSet, ThermoFluidPlant
 
 # 1 mm track at dx = 10 um (grains of 4 dx): about 1,300 particles, a layer in a few seconds
@@ -54,6 +55,33 @@ def test_metal_heights_of_a_lattice_are_its_heights():
     parts.add(np.repeat(np.arange(6), 5), np.tile(np.arange(5), 6), 0, -1, 0.0, 7900.0)
     parts.rebuild()
     np.testing.assert_allclose(parts.zm, parts.z, rtol=0, atol=1e-18)
+
+
+def test_beer_lambert_depth_skips_gaps_between_grains():
+    """A layer above a 3-cell gap: the laser deposits into the moving set exactly what
+    it deposits into the same metal without the gap (the k-th particle from the top
+    of a column gets the same heat), and the beam reaches the metal under the gap."""
+    dx, beta, ncol = 7e-6, 1.0 / 6.5e-6, 40
+
+    def moving(rows_top_gap):
+        parts = MovingParticleSet(dx=dx, h=1.3 * dx, z0=0.0)
+        parts.add(np.repeat(np.arange(ncol), 10), np.tile(np.arange(10), ncol), 1, 0, 0.0,
+                  7900.0)
+        top_z = (np.arange(4) + 10 + rows_top_gap + 0.5) * dx
+        xs = np.repeat((np.arange(ncol) + 0.5) * dx, 4)
+        parts.add_points(xs, np.tile(top_z, ncol), 1, 0, 0.0, np.full(xs.size, 7900 * dx * dx),
+                         7900.0)
+        parts.rebuild()
+        heat = np.zeros(parts.n)
+        p = laser_deposit(0.14e-3, 4e5, 40e-6, beta, dx, parts.col_x, parts.col_ptr, parts.zm,
+                          parts.kind, parts.mass, 1e-6, heat)
+        return parts, p, heat
+
+    gap, p_gap, h_gap = moving(3)
+    compact, p_compact, h_compact = moving(0)
+    assert p_gap == pytest.approx(p_compact, rel=1e-14)
+    np.testing.assert_allclose(h_gap, h_compact, rtol=1e-12, atol=1e-300)  # same order
+    assert h_gap[gap.z < 10 * dx].sum() > 0.0
 
 
 def _graph(parts):

@@ -96,7 +96,7 @@ def hydrostatic_column(n_x: int = 15, n_z: int = 30, height: float = 1.0, g: flo
 
 def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: float = 1.0,
                    ohnesorge: float = 0.25, t_end: float | None = None,
-                   h_factor: float = 1.3) -> dict:
+                   h_factor: float = 1.3, surface_model: str = "csf") -> dict:
     """A square patch (side ``side`` m on n x n particles) relaxing under surface tension.
 
     The patch conserves its area, so it ends a disc of R = side / sqrt(pi); the
@@ -104,7 +104,8 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     mu = Oh sqrt(rho0 sigma R); c0 = 30 x sqrt(sigma / (rho0 R)) (the corners of the
     square start at several times the capillary speed). Measured: mean pressure of the particles
     within R / 2 of the centre of mass; circularity as the relative spread of the
-    surface particles' distance from the centre.
+    surface particles' distance from the centre. ``surface_model``: the normal part
+    of surface tension (:data:`.fluid.SURFACE_MODELS`).
     """
     dx = side / n
     h = h_factor * dx
@@ -115,7 +116,7 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     mu = ohnesorge * math.sqrt(rho0 * sigma * radius)
     params = FluidParams(density=rho0, sound_speed=c0, eos_gamma=7.0, viscosity=mu,
                          surface_tension=sigma, dsigma_dT=0.0, gravity=(0.0, 0.0),
-                         carman_kozeny=0.0)
+                         carman_kozeny=0.0, surface_model=surface_model)
     i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     x = (i.ravel() + 0.5) * dx
     z = (k.ravel() + 0.5) * dx

@@ -93,7 +93,7 @@ def advance_set(parts, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius,
     and return value, with the particle state and derived structures taken from ``parts``).
     ``z_laser`` (m, per particle): the heights the laser measures its Beer-Lambert
     depth from (default the particles' z; moving particles pass their metal heights,
-    :mod:`.columns`)."""
+    :meth:`.thermofluid.MovingParticleSet._heights`)."""
     return advance(
         parts.H, parts.T, parts.k, parts.kind, parts.mass,
         parts.z if z_laser is None else z_laser, parts.ix, parts.iz,

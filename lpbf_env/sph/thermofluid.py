@@ -9,10 +9,11 @@ contract are the thermal fidelity's):
   cell a particle sits in, recomputed after every motion, so that the column
   structure the thermal kernels read (particles of a column contiguous and
   ordered by height, ``col_ptr``, ``top_idx``) is rebuilt from the particles.
-  The Beer-Lambert depth is measured through metal (:mod:`.columns`: the
-  *metal height* of a particle skips the gaps between powder grains; every
-  particle counts as one slab dx thick, as on the lattice, so that the
-  source's shares down a column tile exactly and conserve the beam's power),
+  The Beer-Lambert depth is measured through metal (the *metal height* zm of a
+  particle, :meth:`MovingParticleSet._heights`, skips the gaps between powder
+  grains: every particle counts as one slab dx thick below its column's top, as
+  on the lattice, so that the source's shares down a column tile exactly and
+  conserve the beam's power),
   the losses and theta come from the top particle of each column.
 * **Real powder grains**: every layer's rainfall DEM bed (:func:`.dem.settle_layer`)
   is filled with particles at dx (:func:`.dem.grain_particles`, each grain's
@@ -91,7 +92,7 @@ class MovingParticleSet(ParticleSet):
 
     Adds velocity ``u``, ``w`` (m/s), density ``rho`` (kg/m^3), the flow phase
     ``phase`` (:data:`.fluid.FLUID` or :data:`.fluid.WALL`) and the metal heights
-    ``zm`` (m, :mod:`.columns`). ``ix``, ``iz`` are the cell (width dx) each
+    ``zm`` (m, :meth:`_heights`). ``ix``, ``iz`` are the cell (width dx) each
     particle lies in; :meth:`rebuild` recomputes them from x, z, sorts the
     particles by column and height, and rebuilds the neighbours and the pair
     coefficients from the current positions and volumes m / rho.
@@ -199,7 +200,7 @@ class MovingParticleSet(ParticleSet):
 
     def _heights(self) -> None:
         # metal heights: each particle of a column is one slab dx thick below the
-        # column's top, gaps skipped (.columns); with the slabs tiling exactly, the
+        # column's top, gaps skipped; with the slabs tiling exactly, the
         # Beer-Lambert shares of a column sum to its normalisation and the laser
         # kernel deposits exactly the power it reports
         counts = np.diff(self.col_ptr)
