@@ -105,8 +105,9 @@ class ParticleSet:
             setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
 
     def _list_radius(self) -> float:
-        """Radius (m) of the neighbour lists: the kernel support 2h (particles that do
-        not move need no skin)."""
+        """Radius (m) of the neighbour lists: the kernel support 2h. No skin: lattice
+        particles do not move, and a moving set updates the rows of what moved after
+        every motion (:meth:`.thermofluid.MovingParticleSet.refresh`)."""
         return SUPPORT * self.h
 
     def _derive(self) -> None:

@@ -95,7 +95,9 @@ class MovingParticleSet(ParticleSet):
     ``zm`` (m, :meth:`_heights`). ``ix``, ``iz`` are the cell (width dx) each
     particle lies in; :meth:`rebuild` recomputes them from x, z, sorts the
     particles by column and height, and rebuilds the neighbours and the pair
-    coefficients from the current positions and volumes m / rho.
+    coefficients from the current positions and volumes m / rho; after a flow step
+    :meth:`refresh` does the same for the rows within reach of what moved. The lists
+    hold the pairs within 2h exactly (no Verlet skin: they are never stale).
     """
 
     rho0: float = 7900.0
@@ -144,10 +146,6 @@ class MovingParticleSet(ParticleSet):
         self.ix = np.clip(np.floor(self.x / self.dx), 0, self.n_columns - 1).astype(np.int32)
         self.iz = np.floor((self.z - self.z0) / self.dx).astype(np.int32)
         return np.lexsort((self.z, self.ix))
-
-    def _list_radius(self) -> float:
-        # the flow's own Verlet radius (.cells), so that one reach covers both
-        return SUPPORT * self.h + DEFAULT_SKIN * self.h
 
     def _sort(self, derived: tuple[str, ...] = ()) -> np.ndarray:
         """Bin and sort by (column, z) the particles' state and the ``derived``
