@@ -245,11 +245,15 @@ def _run_print(task: Mapping[str, Any]) -> dict[str, Any]:
     """Print one part with identification excitation (one task of the sweep).
 
     ``task``: ``print_index``, root ``seed`` and ``env_kwargs``; the print's seed
-    sequence is the ``print_index``-th child of ``SeedSequence(seed)``.
+    sequence is the ``print_index``-th child of ``SeedSequence(seed)``. A layer that
+    raises :class:`lpbf_env.sph.stability.StabilityError` ends the print: the layers
+    before it are kept (each is a complete sample of the data set) and the message
+    is returned as ``stability_error`` (None when the print ran to the end).
     """
     import gymnasium as gym
 
     import lpbf_env  # noqa: F401  (registers the environments)
+    from lpbf_env.sph.stability import StabilityError
 
     print_index, env_kwargs = int(task["print_index"]), dict(task["env_kwargs"])
     # SeedSequence(seed).spawn(n)[p] is SeedSequence(seed, spawn_key=(p,)): the same
@@ -266,11 +270,16 @@ def _run_print(task: Mapping[str, Any]) -> dict[str, Any]:
                                                       "layer", "mask", "depth_box",
                                                       "length_box")}
         done = False
+        error = None
         while not done:
             mask = np.asarray(info["next_mask"], dtype=bool)
             theta_obs = float(np.asarray(obs).reshape(-1)[0])
             u = identification_profile(rng, mask, p_lo, p_hi)
-            obs, _, terminated, truncated, info = env.step(u.astype(np.float32))
+            try:
+                obs, _, terminated, truncated, info = env.step(u.astype(np.float32))
+            except StabilityError as exc:
+                error = f"layer {len(rows['layer'])}: {exc}"
+                break
             rows["theta"].append(float(info.get("theta", theta_obs)))
             rows["depth"].append(np.asarray(info["depth"], dtype=float))
             rows["length"].append(np.asarray(info["length"], dtype=float))
@@ -280,7 +289,11 @@ def _run_print(task: Mapping[str, Any]) -> dict[str, Any]:
             rows["layer"].append(int(info.get("layer", len(rows["layer"]))))
             rows["mask"].append(mask)
             done = bool(terminated or truncated)
-        out = {k: np.asarray(v) for k, v in rows.items()}
+        n_seg = int(env.unwrapped.cfg.process.n_controls)
+        out = {k: np.asarray(v, dtype=bool if k == "mask" else None) for k, v in rows.items()}
+        for k in ("depth", "length", "power", "mask", "depth_box", "length_box"):
+            out[k] = out[k].reshape(-1, n_seg)  # also when no layer finished
+        out["stability_error"] = error
         out["print_index"] = np.full(len(rows["theta"]), print_index, dtype=np.int64)
         out["env_seed"] = env_seed
         out["provenance"] = _env_provenance(env, env_kwargs)
@@ -354,6 +367,10 @@ def generate_dataset(
         "env_kwargs": {k: (v if is_jsonable(v) else repr(v)) for k, v in env_kwargs.items()},
         "excitation": "identification_profile, 3 sections, U[power_min, power_max]",
         "melt_pool_measure": prov.get("melt_pool_measure"),
+        # prints cut short by a StabilityError: {print index: message}; their earlier
+        # layers are in the data
+        "stability_errors": {str(i): r["stability_error"] for i, r in enumerate(results)
+                             if r.get("stability_error")},
         "code_version": code_version(),
         "date": utc_now(),
     }

@@ -16,7 +16,9 @@ grains themselves), the same seed, and records per layer the mean melt pool dept
 and length (m, liquidus measure, laser-on segments), theta (K), the wall seconds by
 phase and, for the thermo-fluid plant, its flow statistics. Finished prints are
 kept in the JSON and skipped on a rerun (resume). Prints a table of the per-layer
-differences and draws depth, length and theta per layer for both fidelities.
+differences and draws depth, length and theta per layer for both fidelities. A print
+that raises a ``StabilityError`` keeps its finished layers and records the message
+(``stability_error``); the differences then cover the layers both fidelities have.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import lpbf_env  # noqa: F401  (registers the envs)
 from agents.identification import identification_profile
 from lpbf_env.io import atomic_write, code_version, dumps, utc_now
 from lpbf_env.plots import save_figure
+from lpbf_env.sph.stability import StabilityError
 
 ENVS = {"brick": "LPBF-Brick-v0", "overhang": "LPBF-Overhang-v0"}
 FIDELITIES = ("thermal", "thermofluid")
@@ -59,11 +62,16 @@ def run_print(fidelity: str, geometry: str, dx: float, n_layers: int, power: flo
                    n_layers=n_layers)
     env_seed, policy = _inputs(inputs, power, seed)
     _, info = env.reset(seed=env_seed)
-    layers = []
+    layers, error = [], None
     for _ in tqdm(range(n_layers), desc=f"{fidelity} {geometry} {inputs}", leave=False):
         t0 = time.perf_counter()
         u = policy(np.asarray(info["next_mask"], dtype=bool))
-        _, _, _, _, info = env.step(u.astype(np.float32))
+        try:
+            _, _, _, _, info = env.step(u.astype(np.float32))
+        except StabilityError as exc:  # the print ends; its finished layers are kept
+            error = f"layer {len(layers)}: {exc}"
+            print(f"{fidelity} {geometry} {inputs} stopped: {error}")
+            break
         r = env.unwrapped.last_result
         layers.append({"layer": r.layer, "mean_depth_m": r.mean_depth,
                        "mean_length_m": r.mean_length, "theta_K": r.theta,
@@ -74,7 +82,7 @@ def run_print(fidelity: str, geometry: str, dx: float, n_layers: int, power: flo
                        "n_particles": r.n_particles})
     env.close()
     return {"fidelity": fidelity, "geometry": geometry, "inputs": inputs, "seed": env_seed,
-            "layers": layers}
+            "layers": layers, "stability_error": error}
 
 
 def _key(fidelity: str, geometry: str, inputs: str) -> str:
@@ -188,7 +196,8 @@ def main() -> None:
         for geometry in geometries:
             for fid in args.fidelities.split(","):
                 key = _key(fid, geometry, name)
-                if key in runs and len(runs[key]["layers"]) == args.n_layers:
+                if key in runs and (len(runs[key]["layers"]) == args.n_layers
+                                    or runs[key].get("stability_error")):
                     continue
                 runs[key] = run_print(fid, geometry, args.dx * 1e-6, args.n_layers,
                                       args.power, args.seed, name)

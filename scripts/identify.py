@@ -21,7 +21,9 @@ model simulated through each layer from x0 = 0 with the applied powers, next to
 the paper's table and the paper's one-model-per-layer fit. Writes the models
 (``--out``, default the shipped ``agents/data/lpv_thermal_dx7.npz``, and
 ``<out>_box.npz``), the datasets (HDF5), a JSON report and the model-validation
-figure. ``--reuse`` refits on the datasets already in ``--data-dir``. Every
+figure. A print that raises a ``StabilityError`` (the thermo-fluid plant's checks)
+keeps the layers before it and is named in the output and the data's metadata.
+``--reuse`` refits on the datasets already in ``--data-dir``. Every
 finished print is kept in ``--data-dir/{train,val}_prints/`` at once; ``--resume``
 skips the prints already there (a killed run continues to the same data set).
 """
@@ -85,6 +87,8 @@ def main() -> None:
                                           run_dir=data_dir / f"{name}_prints",
                                           resume=args.resume)
             sets[name].save(path)
+        for index, message in sets[name].metadata.get("stability_errors", {}).items():
+            print(f"{name} print {index} cut short (its earlier layers are kept): {message}")
     if args.val_from_train:
         prints = np.unique(sets["train"].print_index)
         held = prints[-args.val_from_train:]
@@ -122,7 +126,10 @@ def main() -> None:
               "n_knots": {m: models[m].metadata["n_knots"] for m in measures},
               "smoothness": {m: models[m].metadata["smoothness"] for m in measures},
               "paper_rmse_um": PAPER_RMSE_UM, "theta_range_K": theta_range,
-              "model": str(out), "model_box": str(box_path), "figure": args.figure}
+              "model": str(out), "model_box": str(box_path), "figure": args.figure,
+              "stability_errors": {name: d.metadata.get("stability_errors", {})
+                                   for name, d in sets.items()},
+              "n_layers_used": {name: int(d.n_layers) for name, d in sets.items()}}
     (data_dir / "report.json").write_text(json.dumps(report, indent=1))
     m = models["liquidus"]
     print(f"\nLPV model: {m.n_points} knots, theta {m.theta_range[0]:.0f}-"

@@ -12,6 +12,8 @@ import pytest
 from agents.identification import IdentificationData, generate_dataset, identification_profile
 from agents.lpv import LPVModel, fit_layer, simulate_affine, synthetic_model
 from agents.plots import plot_validation
+from lpbf_env.sph.plant import ThermalPlant
+from lpbf_env.sph.stability import StabilityError
 
 N = 40
 
@@ -378,3 +380,25 @@ def test_generate_dataset_smoke(tmp_path):
     model = LPVModel.fit(IdentificationData.load(tmp_path / "ident.h5"))
     assert np.isfinite(model.rmse(ds)["depth"])
     print(f"generate_dataset smoke: {time.perf_counter() - t0:.1f} s")
+
+
+def test_a_print_cut_short_by_instability_keeps_its_layers(monkeypatch):
+    """A print whose second layer raises StabilityError keeps its first layer in the
+    data set, the other print is whole, and the metadata names the failure."""
+    original = ThermalPlant.print_layer
+    calls = {"n": 0}
+
+    def print_layer(self, power):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the first print's second layer
+            raise StabilityError("peak flow speed 33 m/s exceeds c0 / 10 (test)")
+        return original(self, power)
+
+    monkeypatch.setattr(ThermalPlant, "print_layer", print_layer)
+    ds = generate_dataset(2, seed=4, env_kwargs={"dx": 14e-6, "n_layers": 2}, processes=1,
+                          progress=False)
+    np.testing.assert_array_equal(ds.print_index, [0, 1, 1])
+    np.testing.assert_array_equal(ds.layer, [0, 0, 1])
+    assert ds.depth.shape == (3, N)
+    assert list(ds.metadata["stability_errors"]) == ["0"]
+    assert "33 m/s" in ds.metadata["stability_errors"]["0"]

@@ -40,3 +40,29 @@ def test_liquidus_crossing_on_a_linear_profile_is_exact():
     # still linear: the crossing is exact
     assert abs(d_liq - expected) < 1e-9
     assert d_box == int(np.floor((t_top - mat_cfg.liquidus) / slope)) + 1
+
+
+def test_liquidus_measure_with_two_particles_in_a_cell():
+    """Moving particles can share a cell: a cooler particle listed after the liquid
+    one in the same cell must not hide it (the measure once returned -1e300 cells
+    when every inside cell was hidden so). The cell takes the hottest particle, so
+    the column with an extra cold particle in its top cell measures as without it."""
+    mat_cfg = MaterialConfig()
+    mat = material_array(mat_cfg, 293.0)
+    nz = 12
+    iz = np.arange(nz, dtype=np.int64)
+    ix = np.zeros(nz, dtype=np.int64)
+    T = 2100.0 - 55.0 * (nz - 1 - iz)
+    H = np.array([enthalpy(t, mat) for t in T])
+    kind = np.full(nz, SOLID, dtype=np.int8)
+    alone = melt_pool_liquidus(H, mat, mat[8], ix, iz, kind)
+    inside = np.flatnonzero(H >= mat[8])
+    assert inside.size >= 2
+    # a cold particle in every inside cell, after the liquid one
+    cold = np.full(inside.size, enthalpy(500.0, mat))
+    shared = melt_pool_liquidus(np.concatenate([H, cold]), mat, mat[8],
+                                np.concatenate([ix, ix[inside]]),
+                                np.concatenate([iz, iz[inside]]),
+                                np.concatenate([kind, kind[inside]]))
+    assert shared == alone
+    assert 0.0 < shared[0] < nz

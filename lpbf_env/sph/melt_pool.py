@@ -98,7 +98,9 @@ def melt_pool_liquidus(H, mat, h_thr, ix, iz, kind):
     an inside particle and its outside lattice neighbour, crosses T(h_thr); the top
     edge is the top of the top-most inside cell (the free surface). Depth and length
     are thus continuous in time instead of moving in whole steps of dx. Floats in
-    units of dx; (0, 0) when nothing is inside.
+    units of dx; (0, 0) when nothing is inside. A cell holding several particles
+    (moving particles) takes the hottest one's temperature, and is inside when any
+    of its free particles is.
     """
     ixmin = 1 << 30
     ixmax = -(1 << 30)
@@ -123,8 +125,11 @@ def melt_pool_liquidus(H, mat, h_thr, ix, iz, kind):
         a = ix[i] - x0
         b = iz[i] - z0
         if 0 <= a < nx and 0 <= b < nz:
-            tg[a, b] = temperature(H[i], mat)
-            inside[a, b] = kind[i] != FIXED and H[i] >= h_thr
+            ti = temperature(H[i], mat)
+            if not (tg[a, b] >= ti):  # NaN (empty cell) or cooler: the hottest decides
+                tg[a, b] = ti
+            if kind[i] != FIXED and H[i] >= h_thr:
+                inside[a, b] = True
     t_thr = temperature(h_thr, mat)
     zlow = 1e300
     xlo = 1e300

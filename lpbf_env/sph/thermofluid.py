@@ -170,8 +170,8 @@ class MovingParticleSet(ParticleSet):
         relabelled (:func:`.neighbors.update_rows`). ``dirty`` must hold every particle
         within the list radius of a moving one, before and after the motion; where a
         moved particle's new row shows that it did not, everything is rebuilt.
-        Gives the lists a full build would, up to entries beyond the kernel support
-        (whose coefficient is zero). Returns True if it rebuilt everything."""
+        Gives exactly the lists and coefficients of a full build (tested). T and k
+        follow the new order. Returns True if it rebuilt everything."""
         mask = np.zeros(self.n, dtype=bool)
         mask[dirty] = True
         order = self._sort(("T", "k"))
@@ -182,7 +182,9 @@ class MovingParticleSet(ParticleSet):
             self.x, self.z, self._list_radius(), self.indptr, self.indices, self.G, order,
             mask, moved)
         if not ok:
+            T, k = self.T, self.k
             self._derive()
+            self.T, self.k = T, k  # still valid: the order is the new one already
             self._heights()
             return True
         pair_coefficients_rows(self.x, self.z, self.vol, self.indptr, self.indices, self.h,
