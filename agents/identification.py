@@ -278,7 +278,7 @@ def _run_print(task: Mapping[str, Any]) -> dict[str, Any]:
             try:
                 obs, _, terminated, truncated, info = env.step(u.astype(np.float32))
             except StabilityError as exc:
-                error = f"layer {len(rows['layer'])}: {exc}"
+                error = str(exc)  # the plant's message names the layer
                 break
             rows["theta"].append(float(info.get("theta", theta_obs)))
             rows["depth"].append(np.asarray(info["depth"], dtype=float))

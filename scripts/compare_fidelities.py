@@ -69,7 +69,7 @@ def run_print(fidelity: str, geometry: str, dx: float, n_layers: int, power: flo
         try:
             _, _, _, _, info = env.step(u.astype(np.float32))
         except StabilityError as exc:  # the print ends; its finished layers are kept
-            error = f"layer {len(layers)}: {exc}"
+            error = str(exc)  # the plant's message names the layer
             print(f"{fidelity} {geometry} {inputs} stopped: {error}")
             break
         r = env.unwrapped.last_result
