@@ -36,48 +36,43 @@ def _cell_sort(x, z, cell, xmin, zmin):
     return order, start, nx, nz
 
 
+@nb.njit(cache=True, inline="always")
+def _search_row(i, x, z, r2, cell, xmin, zmin, order, start, nx, nz, out, p, write):
+    """The binned particles within sqrt(r2) (m) of particle ``i``, self excluded, in
+    cell order: written to ``out[p:]`` when ``write``; returns p + their count."""
+    cx = int((x[i] - xmin) / cell)
+    cz = int((z[i] - zmin) / cell)
+    for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+        for az in range(max(cz - 1, 0), min(cz + 2, nz)):
+            b = ax * nz + az
+            for k in range(start[b], start[b + 1]):
+                j = order[k]
+                if j != i:
+                    dx = x[i] - x[j]
+                    dz = z[i] - z[j]
+                    if dx * dx + dz * dz < r2:
+                        if write:
+                            out[p] = j
+                        p += 1
+    return p
+
+
 @nb.njit(cache=True, parallel=True)
 def _count(x, z, radius, cell, xmin, zmin, order, start, nx, nz):
     n = x.shape[0]
     counts = np.zeros(n, dtype=np.int64)
-    r2 = radius * radius
+    none = np.zeros(0, dtype=np.int64)
     for i in nb.prange(n):
-        cx = int((x[i] - xmin) / cell)
-        cz = int((z[i] - zmin) / cell)
-        c = 0
-        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
-            for az in range(max(cz - 1, 0), min(cz + 2, nz)):
-                b = ax * nz + az
-                for k in range(start[b], start[b + 1]):
-                    j = order[k]
-                    if j != i:
-                        dx = x[i] - x[j]
-                        dz = z[i] - z[j]
-                        if dx * dx + dz * dz < r2:
-                            c += 1
-        counts[i] = c
+        counts[i] = _search_row(i, x, z, radius * radius, cell, xmin, zmin, order, start,
+                                nx, nz, none, 0, False)
     return counts
 
 
 @nb.njit(cache=True, parallel=True)
 def _fill(x, z, radius, cell, xmin, zmin, order, start, nx, nz, indptr, indices):
-    n = x.shape[0]
-    r2 = radius * radius
-    for i in nb.prange(n):
-        cx = int((x[i] - xmin) / cell)
-        cz = int((z[i] - zmin) / cell)
-        p = indptr[i]
-        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
-            for az in range(max(cz - 1, 0), min(cz + 2, nz)):
-                b = ax * nz + az
-                for k in range(start[b], start[b + 1]):
-                    j = order[k]
-                    if j != i:
-                        dx = x[i] - x[j]
-                        dz = z[i] - z[j]
-                        if dx * dx + dz * dz < r2:
-                            indices[p] = j
-                            p += 1
+    for i in nb.prange(x.shape[0]):
+        p = _search_row(i, x, z, radius * radius, cell, xmin, zmin, order, start, nx, nz,
+                        indices, indptr[i], True)
         # sorted columns keep the gather in the conduction kernel monotone in memory
         indices[indptr[i]:p].sort()
 
@@ -135,39 +130,21 @@ def update_rows(x, z, radius, indptr, indices, payload, perm, dirty, moved):
     zmin -= radius * 1.001
     xmax += radius
     zmax += radius
-    nc = 0
-    for i in range(n):
-        if nd > 0 and xmin <= x[i] <= xmax and zmin <= z[i] <= zmax:
-            nc += 1
-    cand = np.empty(nc, dtype=np.int64)
-    c = 0
-    for i in range(n):
-        if nd > 0 and xmin <= x[i] <= xmax and zmin <= z[i] <= zmax:
-            cand[c] = i
-            c += 1
+    inside = (x >= xmin) & (x <= xmax) & (z >= zmin) & (z <= zmax)
+    cand = np.flatnonzero(inside) if nd > 0 else np.zeros(0, dtype=np.int64)
+    nc = cand.shape[0]
     order, start, nx, nz = _cell_sort(x[cand], z[cand], cell, xmin, zmin)
     for k in range(nc):  # cell order -> particle label
         order[k] = cand[order[k]]
     counts = np.empty(n, dtype=np.int64)
     r2 = radius * radius
+    none = np.zeros(0, dtype=np.int64)
     for i in nb.prange(n):
-        if not dirty[i]:
+        if dirty[i]:
+            counts[i] = _search_row(i, x, z, r2, cell, xmin, zmin, order, start, nx, nz, none,
+                                    0, False)
+        else:
             counts[i] = indptr[perm[i] + 1] - indptr[perm[i]]
-            continue
-        cx = int((x[i] - xmin) / cell)
-        cz = int((z[i] - zmin) / cell)
-        m = 0
-        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
-            for az in range(max(cz - 1, 0), min(cz + 2, nz)):
-                b = ax * nz + az
-                for k in range(start[b], start[b + 1]):
-                    j = order[k]
-                    if j != i:
-                        dx = x[i] - x[j]
-                        dz = z[i] - z[j]
-                        if dx * dx + dz * dz < r2:
-                            m += 1
-        counts[i] = m
     new_ptr = np.zeros(n + 1, dtype=np.int64)
     new_ptr[1:] = np.cumsum(counts)
     new_idx = np.empty(new_ptr[-1], dtype=np.int64)
@@ -194,23 +171,12 @@ def update_rows(x, z, radius, indptr, indices, payload, perm, dirty, moved):
                 new_idx[b + 1] = ka
                 new_pay[b + 1] = va
             continue
-        cx = int((x[i] - xmin) / cell)
-        cz = int((z[i] - zmin) / cell)
-        p = p0
-        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
-            for az in range(max(cz - 1, 0), min(cz + 2, nz)):
-                b = ax * nz + az
-                for k in range(start[b], start[b + 1]):
-                    j = order[k]
-                    if j != i:
-                        dx = x[i] - x[j]
-                        dz = z[i] - z[j]
-                        if dx * dx + dz * dz < r2:
-                            new_idx[p] = j
-                            p += 1
-                            if moved[i] and not dirty[j]:
-                                bad[i] = True
+        _search_row(i, x, z, r2, cell, xmin, zmin, order, start, nx, nz, new_idx, p0, True)
         new_idx[p0:p1].sort()
+        if moved[i]:
+            for p in range(p0, p1):
+                if not dirty[new_idx[p]]:
+                    bad[i] = True
     return new_ptr, new_idx, new_pay, not np.any(bad)
 
 

@@ -396,8 +396,7 @@ class ThermoFluidPlant(ThermalPlant):
         parts.phase[:] = np.where(liquid, FLUID, WALL)
         if not liquid.any():
             if resized.size:  # the last liquid froze: its volumes still change
-                self._stats["list_rebuilds"] += int(parts.refresh(resized))
-                self._conduction_limit = self._stability_limit()
+                self._rebin(resized)
             return
         # the flow set: the liquid and everything it can reach within the step
         h = parts.h
@@ -443,11 +442,16 @@ class ThermoFluidPlant(ThermalPlant):
         s["flow_share_max"] = max(s["flow_share_max"], share)
         s["flow_share_sum"] += share
         s["flow_particles_max"] = max(s["flow_particles_max"], int(idx.size))
-        t_mid = time.perf_counter()
-        s["flow_wall_s"] += t_mid - t_wall
-        s["list_rebuilds"] += int(parts.refresh(np.union1d(idx, resized)))
+        s["flow_wall_s"] += time.perf_counter() - t_wall
+        self._rebin(np.union1d(idx, resized))
+
+    def _rebin(self, dirty: np.ndarray) -> None:
+        """Re-bin after the particles ``dirty`` moved or changed volume, and renew the
+        conduction limit that the moved particles set."""
+        t0 = time.perf_counter()
+        self._stats["list_rebuilds"] += int(self.particles.refresh(dirty))
         self._conduction_limit = self._stability_limit()
-        s["rebuild_wall_s"] += time.perf_counter() - t_mid
+        self._stats["rebuild_wall_s"] += time.perf_counter() - t0
 
     def _update_dt(self) -> None:
         super()._update_dt()
