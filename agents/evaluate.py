@@ -16,6 +16,7 @@ from agents.open_loop import OpenLoopAgent
 from lpbf_env.io import atomic_write
 from lpbf_env.plots import plot_layer_averages, plot_time_series, save_figure
 from lpbf_env.rollout import EpisodeRecord, run_episode
+from lpbf_env.sph.stability import StabilityError
 
 ENV_IDS = {"brick": "LPBF-Brick-v0", "overhang": "LPBF-Overhang-v0"}
 
@@ -201,9 +202,11 @@ def _episode_job(job: tuple[str, str, str, str, dict[str, Any], int]) -> dict[st
     env = make_env(geometry, **env_kwargs)
     p = env.unwrapped.cfg.process
     timed = _TimedAgent(agent)
-    rec = run_episode(env, timed, seed=seed, label=label, progress=False)
+    # a plant that diverges ends the print; its finished layers count
+    rec = run_episode(env, timed, seed=seed, label=label, progress=False,
+                      stop_on=(StabilityError,))
     env.close()
-    power = rec.stack("power")
+    power = rec.stack("power").reshape(rec.n_layers, p.n_controls)
     return {
         "agent": label, "spec": spec, "geometry": geometry, "fidelity": fid_label,
         "env_kwargs": env_kwargs, "seed": int(seed), "target_depth_m": p.target_depth,
@@ -216,6 +219,8 @@ def _episode_job(job: tuple[str, str, str, str, dict[str, Any], int]) -> dict[st
         "n_forced_off": int(sum(i["n_forced_off"] for i in rec.infos)),
         "act_time_s": timed.times,
         "return": float(np.sum(rec.rewards)),
+        "n_layers_planned": int(p.n_layers), "n_layers_done": rec.n_layers,
+        "stability_error": rec.error,
     }
 
 
@@ -315,38 +320,75 @@ def _single_thread_worker() -> None:
         pass
 
 
+def _padded(eps: Sequence[Mapping[str, Any]], key: str) -> np.ndarray:
+    """Per-layer entry ``key`` of the prints ``eps`` as (prints, planned layers), NaN
+    after the last layer a stopped print finished."""
+    n = max(e.get("n_layers_planned", len(e[key])) for e in eps)
+    out = np.full((len(eps), n), np.nan)
+    for k, e in enumerate(eps):
+        out[k, :len(e[key])] = e[key]
+    return out
+
+
+def _nan_stat(stat, a: np.ndarray, min_n: int = 1) -> np.ndarray:
+    """``stat(a, axis=0)`` over the finite entries of each column (NaN where a column
+    has fewer than ``min_n``, without numpy's empty-slice warning)."""
+    out = np.full(a.shape[1], np.nan)
+    cols = np.isfinite(a).sum(axis=0) >= min_n
+    if cols.any():
+        out[cols] = stat(a[:, cols], axis=0)
+    return out
+
+
 def summarize(episodes: Sequence[Mapping[str, Any]],
               layers: tuple[int, int] = (3, 10)) -> list[dict[str, Any]]:
     """Per (fidelity, geometry, agent): RMS depth error of ``layers`` (mean, std, min, max
     over seeds, m), bound violations (requested powers outside the bounds where the laser
     is on, ``n_clipped``, plus non-zero requests where it is off, ``n_forced_off``), energy
-    per layer (J, mean over layers and seeds) and act time (median, p95, s)."""
+    per layer (J, mean over layers and seeds) and act time (median, p95, s).
+
+    A print the plant stopped (``stability_error``) counts with its finished layers:
+    its missing layers are NaN, its RMS is over the finished layers of ``layers`` (NaN
+    if none), the means over seeds skip NaN, and the row lists it under ``stopped``
+    (seed, layers done, message).
+    """
     groups: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
     for ep in episodes:
         groups.setdefault((ep["fidelity"], ep["geometry"], ep["agent"]), []).append(ep)
     rows = []
     for (fid, geom, label), eps in groups.items():
         eps = sorted(eps, key=lambda e: e["seed"])
-        err = np.array([e["layer_error_m"] for e in eps])
+        err = _padded(eps, "layer_error_m")
         lo, hi = max(1, layers[0]), min(err.shape[1], layers[1])
         if hi < lo:
             raise ValueError(f"layers={layers} selects no layer of a {err.shape[1]}-layer print")
-        rms = np.sqrt(np.mean(err[:, lo - 1:hi] ** 2, axis=1))
+        window = err[:, lo - 1:hi]
+        done = np.isfinite(window).sum(axis=1)
+        rms = np.full(len(eps), np.nan)
+        rms[done > 0] = np.sqrt(np.nanmean(window[done > 0] ** 2, axis=1))
+        ok = rms[np.isfinite(rms)]
         t = np.concatenate([e["act_time_s"] for e in eps])
         rows.append({
             "fidelity": fid, "geometry": geom, "agent": label, "seeds": [e["seed"] for e in eps],
-            "rms_depth_error_m": rms.tolist(), "rms_mean_m": float(rms.mean()),
-            "rms_std_m": float(rms.std(ddof=1)) if rms.size > 1 else 0.0,
-            "rms_min_m": float(rms.min()), "rms_max_m": float(rms.max()),
-            "layer_error_mean_m": err.mean(axis=0).tolist(),
-            "layer_error_std_m": (err.std(axis=0, ddof=1) if len(eps) > 1
+            "rms_depth_error_m": rms.tolist(),
+            "rms_mean_m": float(ok.mean()) if ok.size else float("nan"),
+            "rms_std_m": float(ok.std(ddof=1)) if ok.size > 1 else 0.0,
+            "rms_min_m": float(ok.min()) if ok.size else float("nan"),
+            "rms_max_m": float(ok.max()) if ok.size else float("nan"),
+            "layer_error_mean_m": _nan_stat(np.nanmean, err).tolist(),
+            "layer_error_std_m": (_nan_stat(lambda a, axis: np.nanstd(a, axis=axis, ddof=1),
+                                            err, 2) if len(eps) > 1
                                   else np.zeros(err.shape[1])).tolist(),
-            "layer_mean_depth_mean_m": np.mean([e["layer_mean_depth_m"] for e in eps],
-                                               axis=0).tolist(),
-            "layer_mean_power_mean_W": np.mean([e["layer_mean_power_W"] for e in eps],
-                                               axis=0).tolist(),
+            "layer_mean_depth_mean_m": _nan_stat(np.nanmean,
+                                                 _padded(eps, "layer_mean_depth_m")).tolist(),
+            "layer_mean_power_mean_W": _nan_stat(np.nanmean,
+                                                 _padded(eps, "layer_mean_power_W")).tolist(),
+            "stopped": [{"seed": e["seed"], "layers_done": e["n_layers_done"],
+                         "message": e["stability_error"]}
+                        for e in eps if e.get("stability_error")],
             "bound_violations": int(sum(e["n_clipped"] + e["n_forced_off"] for e in eps)),
-            "energy_per_layer_J": float(np.mean([e["energy_per_layer_J"] for e in eps])),
+            "energy_per_layer_J": float(np.mean(np.concatenate(
+                [e["energy_per_layer_J"] for e in eps]))),
             "act_median_s": float(np.median(t)), "act_p95_s": float(np.percentile(t, 95)),
             "n_actions": int(t.size),
         })
@@ -358,13 +400,18 @@ def markdown_table(summary: Sequence[Mapping[str, Any]],
     """The evaluation summary as a Markdown table (micrometres, joules, milliseconds)."""
     head = (f"| plant | geometry | agent | RMS depth error, layers {layers[0]}-{layers[1]} (um), "
             "mean +- std over seeds | min - max (um) | bound violations | energy per layer (J) "
-            "| act median (ms) | act p95 (ms) |\n| --- | --- | --- | --- | --- | --- | --- | --- "
-            "| --- |\n")
+            "| act median (ms) | act p95 (ms) | prints stopped by the plant |\n"
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n")
+
+    def stopped(r) -> str:
+        return ", ".join(f"seed {s['seed']} after {s['layers_done']} layers"
+                         for s in r.get("stopped", [])) or "none"
+
     lines = [f"| {r['fidelity']} | {r['geometry']} | {r['agent']} | {r['rms_mean_m'] * 1e6:.2f} "
              f"+- {r['rms_std_m'] * 1e6:.2f} | {r['rms_min_m'] * 1e6:.2f} - "
              f"{r['rms_max_m'] * 1e6:.2f} | {r['bound_violations']} | "
              f"{r['energy_per_layer_J']:.4f} | {r['act_median_s'] * 1e3:.3f} | "
-             f"{r['act_p95_s'] * 1e3:.3f} |" for r in summary]
+             f"{r['act_p95_s'] * 1e3:.3f} | {stopped(r)} |" for r in summary]
     return head + "\n".join(lines) + "\n"
 
 

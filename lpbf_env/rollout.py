@@ -23,6 +23,8 @@ class EpisodeRecord:
     observations: list[float] = field(default_factory=list)
     infos: list[dict[str, Any]] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
+    error: str | None = None
+    """Why the print stopped early (:func:`run_episode` with ``stop_on``), else None."""
 
     def stack(self, key: str) -> np.ndarray:
         return np.array([info[key] for info in self.infos])
@@ -80,8 +82,15 @@ class EpisodeRecord:
 
 
 def run_episode(env, agent, seed: int | None = 0, label: str | None = None,
-                progress: bool = True) -> EpisodeRecord:
-    """Print a whole part with ``agent.act(observation, info)`` choosing each layer."""
+                progress: bool = True,
+                stop_on: tuple[type[BaseException], ...] = ()) -> EpisodeRecord:
+    """Print a whole part with ``agent.act(observation, info)`` choosing each layer.
+
+    An exception of a type in ``stop_on`` raised by a layer ends the print there: the
+    finished layers are kept and the message goes to ``EpisodeRecord.error`` (e.g.
+    ``stop_on=(StabilityError,)``, a plant that diverged); any other exception
+    propagates.
+    """
     obs, info = env.reset(seed=seed)
     p = env.unwrapped.cfg.process
     rec = EpisodeRecord(label or repr(agent), p.scan_time, p.cooling_time)
@@ -90,8 +99,13 @@ def run_episode(env, agent, seed: int | None = 0, label: str | None = None,
     terminated = truncated = False
     while not (terminated or truncated):
         action = agent.act(obs, info)
+        try:
+            step = env.step(action)
+        except stop_on as exc:
+            rec.error = str(exc)  # the plant's message names the layer
+            break
         rec.observations.append(float(obs[0]))
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, reward, terminated, truncated, info = step
         rec.infos.append(info)
         rec.rewards.append(float(reward))
         bar.update(1)

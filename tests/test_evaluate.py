@@ -94,3 +94,39 @@ def test_evaluation_runs_on_the_sweep_runner_and_resumes(tmp_path, twice):
     for f in sweeps[0].glob("task_*.npz"):
         f.unlink()  # a second call must not need the sweep: the prints are kept
     assert _numbers(evaluate_agents(agents, **kw)) == _numbers(first)
+
+
+def test_a_print_the_plant_stops_keeps_its_finished_layers(monkeypatch):
+    """A StabilityError in a layer ends that print: its finished layers are scored, the
+    message is kept, the other seeds are unaffected and the table says so."""
+    from lpbf_env.env import LPBFLayerEnv
+    from lpbf_env.sph.stability import StabilityError
+
+    full = _run((0, 1), {"open loop 125 W": "open-loop:125"})
+    reset, step = LPBFLayerEnv.reset, LPBFLayerEnv.step
+
+    def seeded_reset(self, *, seed=None, options=None):
+        self.test_seed = seed
+        return reset(self, seed=seed, options=options)
+
+    def failing_step(self, action):  # the plant of seed 1 diverges in its second layer
+        if self.test_seed == 1 and self.plant.layer == 1:
+            raise StabilityError("layer 1: peak flow speed 33 m/s exceeds c0 / 10")
+        return step(self, action)
+
+    monkeypatch.setattr(LPBFLayerEnv, "reset", seeded_reset)
+    monkeypatch.setattr(LPBFLayerEnv, "step", failing_step)
+    res = evaluate_agents({"open loop 125 W": "open-loop:125"}, geometries=("brick",),
+                          seeds=(0, 1), fidelities=TINY, layers=(1, 2), progress=False,
+                          n_layers=2)
+    a, b = res["episodes"]
+    assert a["stability_error"] is None and a["n_layers_done"] == 2
+    assert b["n_layers_done"] == 1 and "33 m/s" in b["stability_error"]
+    assert b["layer_error_m"] == full["episodes"][1]["layer_error_m"][:1]
+    row = res["summary"][0]
+    assert row["stopped"] == [{"seed": 1, "layers_done": 1, "message": b["stability_error"]}]
+    # seed 0 as before; seed 1 over its one finished layer of the window
+    assert row["rms_depth_error_m"][0] == full["summary"][0]["rms_depth_error_m"][0]
+    assert row["rms_depth_error_m"][1] == pytest.approx(abs(b["layer_error_m"][0]), rel=1e-12)
+    assert row["layer_error_mean_m"][1] == full["episodes"][0]["layer_error_m"][1]
+    assert "| seed 1 after 1 layers |" in markdown_table(res["summary"], (1, 2))

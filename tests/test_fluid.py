@@ -10,7 +10,15 @@ import pytest
 from lpbf_env.sph import fluid_verification as fv
 from lpbf_env.sph.cells import VerletList
 from lpbf_env.sph.flow import PARALLEL_MIN, FlowState, run
-from lpbf_env.sph.fluid import FLUID, FluidParams, rates, volumes_and_pressure, wall_state
+from lpbf_env.sph.fluid import (
+    FLUID,
+    FluidParams,
+    elastic_energy,
+    pressure_of,
+    rates,
+    volumes_and_pressure,
+    wall_state,
+)
 from lpbf_env.sph.kernels import SUPPORT, wendland_dwdr, wendland_w
 from lpbf_env.sph.neighbors import build_csr
 from lpbf_env.sph.stability import (
@@ -166,6 +174,17 @@ def test_energy_conserved_without_walls():
     print(f"shear wave: kinetic lost {e0 - e1:.3f} J/m, heat {heat:.3f} J/m")
     assert heat > 0.01 * e0
     assert abs(e1 + heat - e0) < 1e-7 * e0
+
+
+@pytest.mark.parametrize("gamma", [1.0, 7.0])
+def test_compression_energy_is_the_integral_of_the_equation_of_state(gamma):
+    """e(rho) = int_rho0^rho p / rho'^2 d rho' (J/kg), against a quadrature of p."""
+    fp = FluidParams(density=1000.0, sound_speed=20.0, eos_gamma=gamma).array(0.05, 0.065)
+    for rho in (950.0, 1000.0, 1040.0):
+        r = np.linspace(1000.0, rho, 20001)
+        f = np.array([pressure_of(v, fp) for v in r]) / r ** 2
+        quad = float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(r)))
+        assert elastic_energy(rho, fp) == pytest.approx(quad, rel=1e-6, abs=1e-12)
 
 
 def test_mushy_damping_turns_kinetic_energy_into_heat():

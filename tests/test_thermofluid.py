@@ -21,6 +21,7 @@ from lpbf_env.config import make_config
 from lpbf_env.sph.dem import grain_particles
 from lpbf_env.sph.flow import FlowState, run
 from lpbf_env.sph.fluid import FLUID, WALL, FluidParams
+from lpbf_env.sph.stability import StabilityError
 from lpbf_env.sph.thermal import laser_deposit
 from lpbf_env.sph.thermofluid import MovingParticleSet, ThermoFluidPlant
 
@@ -172,6 +173,27 @@ def test_layer_balance_mass_and_flow(printed):
         assert 10.0 * ex["v_peak_m_s"] < ex["sound_speed_m_s"]
         assert 0.0 < ex["flow_share_max"] < 0.5
         assert r.mean_depth > 0.0
+        pc = ex["peak_call"]  # the fastest flow call of the layer and what drove it
+        assert pc["v_max_m_s"] == ex["v_peak_m_s"] and pc["liquid_particles"] > 0
+        assert pc["surface_work_J_m"] != 0.0 and pc["wall_work_J_m"] != 0.0
+
+
+def test_sound_speed_check_names_the_fastest_flow_call(printed):
+    """The per-layer check c0 >= 10 v_peak stops the print with the peak flow call's
+    step, liquid and energy sources in the message (here with c0 set below 10 v_peak
+    of the printed layer)."""
+    from dataclasses import replace
+
+    plant, results = printed
+    v = results[-1].extras["v_peak_m_s"]
+    plant.params = replace(plant.params, sound_speed=5.0 * v)
+    try:
+        with pytest.raises(StabilityError, match=r"^layer \d+: peak flow speed .* The fastest "
+                           r"flow call \(thermal step \d+, \d+ liquid particles\) took .* J/m "
+                           r"of wall-pressure work"):
+            plant._layer_extras()
+    finally:
+        plant.params = replace(plant.params, sound_speed=results[-1].extras["sound_speed_m_s"])
 
 
 def test_powder_consolidates_and_depth_grows(printed):

@@ -253,7 +253,7 @@ def elastic_energy(rho, fp):
     r0 = fp[_RHO0]
     b = r0 * fp[_C0] * fp[_C0] / g
     if g == 1.0:
-        return b * (math.log(rho / r0) + r0 / rho - 1.0)
+        return b / r0 * (math.log(rho / r0) + r0 / rho - 1.0)
     return b * ((rho ** (g - 1.0) - r0 ** (g - 1.0)) / ((g - 1.0) * r0 ** g)
                 + 1.0 / rho - 1.0 / r0)
 

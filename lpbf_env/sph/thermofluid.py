@@ -329,8 +329,16 @@ class ThermoFluidPlant(ThermalPlant):
         st["sound_speed_m_s"] = self.params.sound_speed
         st["binding_limit"] = (max(st["steps_by_limit"], key=st["steps_by_limit"].get)
                                if st["steps_by_limit"] else "conduction")
-        check_sound_speed(self.params.sound_speed, st["v_peak_m_s"],
-                          where=f"layer {self.layer}: ")
+        try:
+            check_sound_speed(self.params.sound_speed, st["v_peak_m_s"],
+                              where=f"layer {self.layer}: ")
+        except StabilityError as exc:
+            pc = st["peak_call"]
+            raise StabilityError(
+                f"{exc}. The fastest flow call (thermal step {pc['thermal_step']}, "
+                f"{pc['liquid_particles']} liquid particles) took {pc['wall_work_J_m']:.3e} "
+                f"J/m of wall-pressure work and {pc['surface_work_J_m']:.3e} J/m of "
+                "surface-force work") from exc
         return st
 
     # ------------------------------------------------------------ integration
@@ -434,8 +442,15 @@ class ThermoFluidPlant(ThermalPlant):
         s["thermal_steps_with_flow"] += 1
         for name, n in st.steps_by_limit.items():
             s["steps_by_limit"][name] = s["steps_by_limit"].get(name, 0) + n
-        s["v_peak_m_s"] = max(s["v_peak_m_s"], st.v_max)
         fl = st.fluid
+        if st.v_max > s["v_peak_m_s"]:
+            # what drove the layer's fastest flow call: the work of the surface forces and
+            # of the wall pressures over it (J/m), and how much liquid it had
+            s["peak_call"] = {"thermal_step": int(step), "v_max_m_s": float(st.v_max),
+                              "liquid_particles": int(fl.sum()),
+                              "surface_work_J_m": float(st.energy[E_SURFACE_WORK]),
+                              "wall_work_J_m": float(st.energy[E_WALL_WORK])}
+        s["v_peak_m_s"] = max(s["v_peak_m_s"], st.v_max)
         s["density_deviation_max"] = max(s["density_deviation_max"], float(
             np.max(np.abs(st.rho[fl] / self.params.density - 1.0))) if fl.any() else 0.0)
         share = idx.size / parts.n
