@@ -407,9 +407,14 @@ def markdown_table(summary: Sequence[Mapping[str, Any]],
         return ", ".join(f"seed {s['seed']} after {s['layers_done']} layers"
                          for s in r.get("stopped", [])) or "none"
 
-    lines = [f"| {r['fidelity']} | {r['geometry']} | {r['agent']} | {r['rms_mean_m'] * 1e6:.2f} "
-             f"+- {r['rms_std_m'] * 1e6:.2f} | {r['rms_min_m'] * 1e6:.2f} - "
-             f"{r['rms_max_m'] * 1e6:.2f} | {r['bound_violations']} | "
+    def rms(r) -> str:
+        if not np.isfinite(r["rms_mean_m"]):  # every print stopped before the window
+            return "no layer of the window | -"
+        return (f"{r['rms_mean_m'] * 1e6:.2f} +- {r['rms_std_m'] * 1e6:.2f} | "
+                f"{r['rms_min_m'] * 1e6:.2f} - {r['rms_max_m'] * 1e6:.2f}")
+
+    lines = [f"| {r['fidelity']} | {r['geometry']} | {r['agent']} | {rms(r)} | "
+             f"{r['bound_violations']} | "
              f"{r['energy_per_layer_J']:.4f} | {r['act_median_s'] * 1e3:.3f} | "
              f"{r['act_p95_s'] * 1e3:.3f} | {stopped(r)} |" for r in summary]
     return head + "\n".join(lines) + "\n"

@@ -130,3 +130,6 @@ def test_a_print_the_plant_stops_keeps_its_finished_layers(monkeypatch):
     assert row["rms_depth_error_m"][1] == pytest.approx(abs(b["layer_error_m"][0]), rel=1e-12)
     assert row["layer_error_mean_m"][1] == full["episodes"][0]["layer_error_m"][1]
     assert "| seed 1 after 1 layers |" in markdown_table(res["summary"], (1, 2))
+    alone = summarize([b], (2, 2))  # the stopped print alone, scored on layer 2 only
+    assert np.isnan(alone[0]["rms_mean_m"])
+    assert "| no layer of the window | - |" in markdown_table(alone, (2, 2))
