@@ -111,12 +111,13 @@ def binding_limit(limits: dict[str, float]) -> tuple[str, float]:
     return name, float(limits[name])
 
 
-def check_sound_speed(c0: float, v_peak: float, where: str = "") -> None:
+def check_sound_speed(c0: float, v_peak: float, where: str = "", detail: str = "") -> None:
     """Raise :class:`StabilityError` if c0 (m/s) is below 10x the peak speed v_peak (m/s):
-    the weakly compressible model then lets the density vary by more than about 1 %."""
+    the weakly compressible model then lets the density vary by more than about 1 %.
+    ``where`` prefixes the message, ``detail`` (a sentence) ends it."""
     if v_peak * SOUND_SPEED_MARGIN > c0:
         raise StabilityError(
             f"{where}peak flow speed {v_peak:.3g} m/s exceeds c0 / {SOUND_SPEED_MARGIN:g} "
             f"= {c0 / SOUND_SPEED_MARGIN:.3g} m/s (sound speed c0 = {c0:.3g} m/s); "
-            "raise sound_speed"
+            "raise sound_speed" + (f". {detail}" if detail else "")
         )

@@ -329,16 +329,13 @@ class ThermoFluidPlant(ThermalPlant):
         st["sound_speed_m_s"] = self.params.sound_speed
         st["binding_limit"] = (max(st["steps_by_limit"], key=st["steps_by_limit"].get)
                                if st["steps_by_limit"] else "conduction")
-        try:
-            check_sound_speed(self.params.sound_speed, st["v_peak_m_s"],
-                              where=f"layer {self.layer}: ")
-        except StabilityError as exc:
-            pc = st["peak_call"]
-            raise StabilityError(
-                f"{exc}. The fastest flow call (thermal step {pc['thermal_step']}, "
-                f"{pc['liquid_particles']} liquid particles) took {pc['wall_work_J_m']:.3e} "
-                f"J/m of wall-pressure work and {pc['surface_work_J_m']:.3e} J/m of "
-                "surface-force work") from exc
+        pc = st.get("peak_call")  # absent in a layer without flow
+        detail = (f"The fastest flow call (thermal step {pc['thermal_step']}, "
+                  f"{pc['liquid_particles']} liquid particles) took {pc['wall_work_J_m']:.3e} "
+                  f"J/m of wall-pressure work and {pc['surface_work_J_m']:.3e} J/m of "
+                  "surface-force work") if pc else ""
+        check_sound_speed(self.params.sound_speed, st["v_peak_m_s"],
+                          where=f"layer {self.layer}: ", detail=detail)
         return st
 
     # ------------------------------------------------------------ integration
