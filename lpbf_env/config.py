@@ -468,6 +468,11 @@ class FluidConfig:
             and adhesion between particles, :mod:`lpbf_env.sph.cohesion`; the
             powder bed's) or ``"csf"`` (continuum surface force, which throws
             molten grains off the bed, docs/thermofluid.md).
+        wall_model: how the solid particles bound the melt, ``"mirror"`` (for
+            each liquid particle a wall is its mirror image, so the walls' pressure
+            work returns as compression energy) or ``"adami"`` (pressure
+            extrapolated from the fluid, Adami et al. 2012, whose work has no partner
+            and pumps small liquid clusters up to the c0 check, docs/thermofluid.md).
     """
 
     sound_speed: float = 150.0
@@ -479,6 +484,7 @@ class FluidConfig:
     flow_safety: float = 1.0
     density_tolerance: float = 0.2
     surface_model: str = "pairwise"
+    wall_model: str = "mirror"
 
     def __post_init__(self) -> None:
         _check_numbers(self)
@@ -487,6 +493,8 @@ class FluidConfig:
         if self.surface_model not in ("pairwise", "csf"):
             raise ValueError(f"surface_model={self.surface_model!r}; choose 'pairwise' or "
                              "'csf'")
+        if self.wall_model not in ("mirror", "adami"):
+            raise ValueError(f"wall_model={self.wall_model!r}; choose 'mirror' or 'adami'")
 
 
 @dataclass(frozen=True)

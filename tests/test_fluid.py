@@ -156,6 +156,24 @@ def test_mass_conserved_exactly_and_energy_ledger_closes():
     assert res["ledger_heat"] == pytest.approx(res["heat"], rel=1e-9)
 
 
+@pytest.mark.parametrize("wall_model", ["mirror", "adami"])
+def test_mirror_walls_give_back_their_work(wall_model):
+    """A sloshing box without gravity: with mirror walls kinetic + compression + heat is
+    conserved (residual measured -2.1e-4 of the initial energy at half the binding step,
+    -2.3e-4 at a quarter: the floor of the diffusion and viscous bookings); Adami's walls
+    put in 68 % of it (their pressure work has no partner in the continuity equation)."""
+    res = fv.sloshing_box(wall_model)
+    print(f"sloshing box, {wall_model} walls ({res['steps']} steps): residual "
+          f"{res['residual']:+.2e}, booked wall work {res['wall_work']:+.3f}, heat "
+          f"{res['heat']:.3f} of the initial energy")
+    assert res["heat"] > 0.5  # the viscosity took most of it
+    if wall_model == "mirror":
+        assert abs(res["residual"]) < 1e-3
+    else:
+        assert res["residual"] > 0.5
+        assert res["wall_work"] == pytest.approx(res["residual"], abs=2e-3)
+
+
 def test_energy_conserved_without_walls():
     """A free shear wave: kinetic + compression + heat (viscous and diffusion) is
     conserved to the integrator's O(dt^2) defect."""
@@ -312,6 +330,9 @@ def test_rate_coupling_conserves_energy_on_a_moving_hot_spot():
           f"liquid particles, peak {res['t_peak']:.0f} K, {res['v_peak']:.2f} m/s; thermal "
           f"balance residual {res['relative_residual']:.1e} of the input")
     assert res["n_liquid_max"] > 5 and res["v_peak"] > 0.1  # it melted and flowed
+    # ... and the walls did not pump the small pool: 0.41 m/s measured with mirror walls,
+    # 13.3 m/s with Adami's (docs/thermofluid.md)
+    assert res["v_peak"] < 1.0
     assert res["flow_heat"] > 0
     assert res["relative_residual"] < 1e-12
 

@@ -25,6 +25,8 @@ from lpbf_env.sph.stability import StabilityError
 from lpbf_env.sph.thermal import laser_deposit
 from lpbf_env.sph.thermofluid import MovingParticleSet, ThermoFluidPlant
 
+WALL_HALF = 25  # the molten grain's wall, -WALL_HALF dx to WALL_HALF dx: wider than the puddle
+
 # 1 mm track at dx = 10 um (grains of 4 dx): about 1,300 particles, a layer in a few seconds
 SMALL = dict(dx=10e-6, n_layers=2, track_length=1e-3, substrate_height=0.07e-3,
              powder="rainfall", fidelity="thermofluid")
@@ -254,7 +256,7 @@ def _grain_on_wall(model: str, t_end: float = 30e-6) -> tuple[float, float, floa
     the centre of mass m, its lowest particle m)."""
     dx, r = 7e-6, 20e-6
     off = grain_particles(r, dx)
-    i, k = np.meshgrid(np.arange(-10, 11), np.arange(-3, 0), indexing="ij")
+    i, k = np.meshgrid(np.arange(-WALL_HALF, WALL_HALF + 1), np.arange(-3, 0), indexing="ij")
     x = np.concatenate([off[:, 0], i.ravel() * dx])
     z = np.concatenate([off[:, 1] + r + 0.5 * dx, (k.ravel() + 0.5) * dx])
     n_d = off.shape[0]
@@ -277,11 +279,12 @@ def _grain_on_wall(model: str, t_end: float = 30e-6) -> tuple[float, float, floa
 
 def test_molten_grain_wets_wall_pairwise():
     """With the pairwise force the grain wets the wall (contact angle 0: it spreads
-    into a puddle) and stays on it: after 60 and 150 us (10 and 25 capillary times
+    into a puddle) and stays on it: after 100 and 150 us (17 and 25 capillary times
     r / sqrt(sigma / (rho r)) = 5.9 us) its centre of mass sits on the wall (measured
-    3.3 and 3.0 um; it started at 23.5 um) and no particle is deeper than dx / 2 in it.
-    The puddle still sloshes (centre-of-mass speed 0.04-0.4 m/s)."""
-    for t_end in (60e-6, 150e-6):
+    3.3 um at both, with mirror walls; it started at 23.5 um, and was at 9.0 um after
+    60 us) and no particle is deeper than dx / 2 in it. The wall (350 um) is wider
+    than the puddle (291 um after 150 us), so liquid cannot run down its ends."""
+    for t_end in (100e-6, 150e-6):
         _, zc, zmin = _grain_on_wall("pairwise", t_end)
         assert 0.0 < zc < 6e-6
         assert zmin > -3.5e-6

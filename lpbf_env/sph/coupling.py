@@ -98,8 +98,12 @@ def moving_hot_spot(n: int = 24, dx: float = 7e-6, t_end: float = 6e-5, power: f
     material = material or MaterialConfig()
     # a tenth of 304L's dsigma/dT: a 15 um hot spot has surface gradients of about 1e8 K/m,
     # whose full Marangoni stress drives tens of m/s (past c0 = 20 m/s); the test is of the
-    # coupling, not of the melt pool
-    params = params or FluidParams(density=material.density, dsigma_dT=-0.43e-4)
+    # coupling, not of the melt pool. The plant's surface and wall models and sound speed
+    # (the pairwise force compresses the melt by more than 10 % at c0 = 20 m/s); with the
+    # CSF, a cluster of a few molten particles among mirror walls is driven to about 10 m/s
+    # by the surface force (docs/thermofluid.md)
+    params = params or FluidParams(density=material.density, dsigma_dT=-0.43e-4,
+                                   surface_model="pairwise", sound_speed=150.0)
     t_amb = 293.0
     mat = material_array(material, t_amb)
     h = 1.3 * dx

@@ -14,8 +14,7 @@ Two phases share one particle set:
 
 * FLUID - molten particles (fraction of fluid f > 0): they move;
 * WALL  - everything else (solid part, unmelted powder, substrate): static,
-  no-slip walls for the fluid (Adami, Hu and Adams 2012, J. Comput. Phys.
-  231:7057).
+  no-slip walls for the fluid (below).
 
 Equations (i a fluid particle, j its neighbours, W the Wendland C2 kernel of
 :mod:`.kernels`, V_j = m_j / rho_j for fluid and m_j / rho0 for walls, v_ij = v_i - v_j):
@@ -29,7 +28,7 @@ measured on the hydrostatic column, 4.7 % low at the bottom without the correcti
     d rho_i / dt = rho_i sum_j V_j v_ij . grad_i W_ij
                    + 2 delta h c0 sum_j V_j (rho_j - rho_i - rho0 g . r_ji / c0^2)
                                           (r_ji . grad_i W_ij) / (r_ij^2 + eta^2)
-    (walls enter the first sum with their own velocity, zero).
+    (a wall enters the first sum with the velocity of its model, below).
 equation of state (Tait; gamma = 1 is the linear law p = c0^2 (rho - rho0)):
     p = rho0 c0^2 / gamma ((rho / rho0)^gamma - 1)
 pressure (the symmetric form that conserves momentum between fluid pairs):
@@ -57,19 +56,32 @@ mushy zone (Carman-Kozeny, Voller and Prakash 1987, Int. J. Heat Mass Transfer
 
 Energy. Between fluid particles the pressure term and the continuity equation
 exchange kinetic and compression energy exactly (the pair is energy
-consistent), and viscous and diffusion losses become heat (above). Walls have no
-partner equation: a wall pressure p_w does work -sum_w V_w p_w / rho_i v_i . grad_i W_iw
-per unit mass on a fluid particle, which is zero on average only for an ideal
-wall. The integrator books it (``wall_power``) so that the ledger
-kinetic + potential + compression + heat - wall work closes; it is measured by
-``fluid_verification.dam_break_energy``.
+consistent), and viscous and diffusion losses become heat (above). A wall's
+pressure p_w does work -sum_w V_w (p_i + p_w) / rho_i v_i . grad_i W_iw per unit
+mass on a fluid particle; whether it returns as compression energy depends on the
+wall model. The integrator books the part that has no partner (``wall_power``), so
+that the ledger kinetic + potential + compression + heat - wall work closes
+(``fluid_verification.dam_break_energy``, ``fluid_verification.sloshing_box``).
 
-Walls (Adami et al. 2012): a wall particle w takes the pressure extrapolated
-from its fluid neighbours f,
-    p_w = (sum_f p_f W_wf + (g - a_w) . sum_f rho_f r_wf W_wf) / sum_f W_wf,
-the density of that pressure by the inverse equation of state, and the ghost
-velocity 2 v_w - sum_f v_f W_wf / sum_f W_wf for the viscous term (v_w = a_w = 0:
-walls are static).
+Walls (``FluidParams.wall_model``). Both give a wall particle w the ghost velocity
+2 v_w - sum_f v_f W_wf / sum_f W_wf of its fluid neighbours f for the viscous term
+(no-slip; v_w = 0, walls are static) and, as a diagnostic, Adami's pressure below.
+
+* ``"mirror"`` (the default): for fluid particle i, each wall neighbour w is i's
+  mirror image, with pressure p_i + rho_i g . (r_w - r_i) in the pressure term and
+  velocity -v_i in i's continuity equation (v_iw = 2 v_i). The pressure work 2 p_i
+  of the wall and the compression of i by the mirror's approach then cancel pair by
+  pair, as between fluid particles; only the hydrostatic part rho_i g . r_wi is
+  booked as wall work. The barrier that keeps liquid out of the wall is i's own
+  density, raised as it approaches.
+* ``"adami"`` (Adami, Hu and Adams 2012, J. Comput. Phys. 231:7057): a wall particle
+  takes the pressure extrapolated from its fluid neighbours,
+      p_w = (sum_f p_f W_wf + (g - a_w) . sum_f rho_f r_wf W_wf) / sum_f W_wf,
+  and the density of that pressure by the inverse equation of state, and enters the
+  continuity equation with its own velocity, zero. Its work has no partner: in a
+  sloshing box without gravity these walls put in 68 % of the initial energy, and in
+  small liquid clusters among walls they pump acoustic oscillations up to tens of m/s
+  (docs/thermofluid.md).
 """
 
 from __future__ import annotations
@@ -97,9 +109,13 @@ WALL, FLUID = 0, 1
 
 # layout of the parameter array the kernels read
 (_RHO0, _C0, _GAMMA, _MU, _SIG0, _DSIG, _TSIG, _GX, _GZ, _DELTA, _CK, _CKEPS, _NTH, _SNORM,
- _GNORM, _LNORM, _H, _CSFN, _PAIR) = range(19)
-N_PARAMS = 19
+ _GNORM, _LNORM, _H, _CSFN, _PAIR, _MIRROR) = range(20)
+N_PARAMS = 20
 SURFACE_MODELS = ("csf", "pairwise")
+WALL_MODELS = ("mirror", "adami")
+"""Pressure and continuity partner of a wall for a fluid particle i: i's mirror image
+(energy-consistent) or the pressure extrapolated from the fluid (Adami et al. 2012,
+whose work has no partner); module docstring."""
 """Normal part of surface tension: CSF (-sigma kappa n delta) or the pairwise force of
 :mod:`.cohesion`; the Marangoni term is the CSF tangential term in both."""
 
@@ -148,6 +164,8 @@ class FluidParams:
             surfaces) or ``"pairwise"`` (:mod:`.cohesion`: cohesion between liquid
             particles and adhesion to the solid, momentum-conserving; the powder
             bed's model, where CSF throws molten grains off the bed).
+        wall_model: ``"mirror"`` (energy-consistent walls, the default) or
+            ``"adami"`` (extrapolated wall pressure); module docstring.
     """
 
     density: float = 7900.0
@@ -163,6 +181,7 @@ class FluidParams:
     carman_eps: float = 1e-3
     normal_threshold: float = NORMAL_THRESHOLD
     surface_model: str = "csf"
+    wall_model: str = "mirror"
 
     def array(self, dx: float, h: float) -> np.ndarray:
         """Pack into the float64 array the kernels read (needs dx and h, m, for the
@@ -194,6 +213,9 @@ class FluidParams:
         pairwise = self.surface_model == "pairwise"
         fp[_CSFN] = 0.0 if pairwise else 1.0
         fp[_PAIR] = pair_strength(self.surface_tension, h / dx) if pairwise else 0.0
+        if self.wall_model not in WALL_MODELS:
+            raise ValueError(f"wall_model={self.wall_model!r}; choose one of {WALL_MODELS}")
+        fp[_MIRROR] = 1.0 if self.wall_model == "mirror" else 0.0
         return fp
 
     def sigma(self, T: float) -> float:
@@ -362,6 +384,7 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gx_c, gz_
     gx = fp[_GX]
     gz = fp[_GZ]
     pair_s = fp[_PAIR]  # strength of the pairwise surface tension (.cohesion), N/m
+    mirror = fp[_MIRROR] != 0.0
     kc = 1.5 * math.pi / (SUPPORT * h)
     for i in range(lo, hi):
         if phase[i] != FLUID:
@@ -418,6 +441,19 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gx_c, gz_
                 # dynamic part of the density difference: the hydrostatic rho0 g . r / c0^2
                 # removed (linearised EOS)
                 diff -= vg * (rd[j] - rdi)
+            elif mirror:
+                # the wall is i's mirror image: pressure p_i plus the hydrostatic difference
+                # (which replaces the p_j of the sum above), velocity -v_i
+                phyd = ri * (gx * (x[j] - xi) + gz * (z[j] - zi))
+                tm = (pi_ + phyd - p[j]) * vf
+                apx += tm * dx
+                apz += tm * dz
+                div += 2.0 * vf * (ui * dx + wi * dz)
+                vwx += vg * (ui - ug[j])
+                vwz += vg * (wi - wg[j])
+                tw = phyd * vf  # only the hydrostatic part has no partner
+                pwx += tw * dx
+                pwz += tw * dz
             else:  # walls enter the divergence with their own velocity, zero
                 div += vf * (ui * dx + wi * dz)
                 vwx += vg * (ui - ug[j])

@@ -8,7 +8,7 @@ laboratory units (metres, ~1000 kg/m^3, seconds) where the analytic regime
 thousand steps; the equations are scale-free, so this verifies the kernels
 that the plant runs at micrometre scale.
 
-* :func:`hydrostatic_column` - a liquid column in a box of Adami walls under
+* :func:`hydrostatic_column` - a liquid column in a box of walls under
   gravity: p = rho0 g (H - z), particles at rest.
 * :func:`laplace_square` - a square liquid patch, no gravity, relaxes to a
   disc; pressure jump sigma / R (2D Laplace).
@@ -17,6 +17,9 @@ that the plant runs at micrometre scale.
   speed tau d / (4 mu), tau = dsigma/dT G; u(z) = tau d / mu (3/4 (z/d)^2 - 1/2 z/d).
 * :func:`dam_break_energy` - a column collapsing in a closed box: kinetic +
   potential + compression + heat conserved (viscous heating).
+* :func:`sloshing_box` - a full closed box without gravity, set sloshing: kinetic +
+  compression + heat conserved with no wall term, which only energy-consistent
+  walls achieve (:data:`.fluid.WALL_MODELS`).
 """
 
 from __future__ import annotations
@@ -281,3 +284,31 @@ def dam_break_energy(n_x: int = 40, n_col: int = 15, n_z: int = 20, height: floa
             "n_fluid": (n0, int(st.fluid.sum())),
             "ledger_heat": float(st.energy[0] + st.energy[1]),
             "steps_by_limit": dict(st.steps_by_limit)}
+
+
+def sloshing_box(wall_model: str = "mirror", n_x: int = 12, n_z: int = 8, dx: float = 0.05,
+                 t_end: float = 0.3, safety: float = 0.5) -> dict:
+    """A box of n_x x n_z fluid cells, closed by walls on every side but the top, no
+    gravity, started with u = cos(pi x / L), w = -1/2 sin(pi z / H) (m/s) and run for
+    ``t_end`` (s) at ``safety`` x the binding step.
+
+    Without gravity no external force acts, so kinetic + compression energy + heat (J/m)
+    is conserved by the semi-discrete equations if the walls give back the work they
+    take. Returns the residual of that total, relative to the initial energy, and the
+    work the integrator booked for the walls on the same scale.
+    """
+    x, z, phase = box(n_x, n_z, dx)
+    fl = phase == FLUID
+    params = FluidParams(density=1000.0, sound_speed=20.0, viscosity=0.5, surface_tension=0.0,
+                         dsigma_dT=0.0, gravity=(0.0, 0.0), carman_kozeny=0.0,
+                         wall_model=wall_model)
+    st = FlowState(x=x, z=z, mass=np.full(x.size, 1000.0 * dx * dx), phase=phase, dx=dx,
+                   h=1.3 * dx, params=params,
+                   u=np.where(fl, np.cos(np.pi * x / (n_x * dx)), 0.0),
+                   w=np.where(fl, -0.5 * np.sin(np.pi * z / (n_z * dx)), 0.0))
+    e0 = sum(st.mechanical_energy())
+    run(st, t_end, safety=safety)
+    e1 = sum(st.mechanical_energy())
+    heat = float(st.energy[0] + st.energy[1])
+    return {"energy0": e0, "residual": (e1 + heat - e0) / e0,
+            "wall_work": float(st.energy[3]) / e0, "heat": heat / e0, "steps": st.steps}

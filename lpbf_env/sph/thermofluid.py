@@ -237,7 +237,8 @@ class ThermoFluidPlant(ThermalPlant):
             density=cfg.material.density, sound_speed=f.sound_speed, viscosity=f.viscosity,
             surface_tension=f.surface_tension, dsigma_dT=f.dsigma_dT,
             surface_tension_temperature=cfg.material.liquidus, delta=f.density_diffusion,
-            carman_kozeny=f.carman_kozeny, surface_model=f.surface_model)
+            carman_kozeny=f.carman_kozeny, surface_model=f.surface_model,
+            wall_model=f.wall_model)
         self._fp = self.params.array(cfg.resolution.dx, cfg.resolution.h)
         self._stats: dict = {}
         self._ledger = np.zeros(8)
