@@ -112,12 +112,12 @@ WALL, FLUID = 0, 1
  _GNORM, _LNORM, _H, _CSFN, _PAIR, _MIRROR) = range(20)
 N_PARAMS = 20
 SURFACE_MODELS = ("csf", "pairwise")
+"""Normal part of surface tension: CSF (-sigma kappa n delta) or the pairwise force of
+:mod:`.cohesion`; the Marangoni term is the CSF tangential term in both."""
 WALL_MODELS = ("mirror", "adami")
 """Pressure and continuity partner of a wall for a fluid particle i: i's mirror image
 (energy-consistent) or the pressure extrapolated from the fluid (Adami et al. 2012,
 whose work has no partner); module docstring."""
-"""Normal part of surface tension: CSF (-sigma kappa n delta) or the pairwise force of
-:mod:`.cohesion`; the Marangoni term is the CSF tangential term in both."""
 
 
 @dataclass(frozen=True)
@@ -441,24 +441,21 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gx_c, gz_
                 # dynamic part of the density difference: the hydrostatic rho0 g . r / c0^2
                 # removed (linearised EOS)
                 diff -= vg * (rd[j] - rdi)
-            elif mirror:
-                # the wall is i's mirror image: pressure p_i plus the hydrostatic difference
-                # (which replaces the p_j of the sum above), velocity -v_i
-                phyd = ri * (gx * (x[j] - xi) + gz * (z[j] - zi))
-                tm = (pi_ + phyd - p[j]) * vf
-                apx += tm * dx
-                apz += tm * dz
-                div += 2.0 * vf * (ui * dx + wi * dz)
+            else:
                 vwx += vg * (ui - ug[j])
                 vwz += vg * (wi - wg[j])
-                tw = phyd * vf  # only the hydrostatic part has no partner
-                pwx += tw * dx
-                pwz += tw * dz
-            else:  # walls enter the divergence with their own velocity, zero
-                div += vf * (ui * dx + wi * dz)
-                vwx += vg * (ui - ug[j])
-                vwz += vg * (wi - wg[j])
-                tw = p[j] * vf
+                if mirror:
+                    # the wall is i's mirror image: pressure p_i plus the hydrostatic
+                    # difference (which replaces the p_j of the sum above), velocity -v_i
+                    phyd = ri * (gx * (x[j] - xi) + gz * (z[j] - zi))
+                    tm = (pi_ + phyd - p[j]) * vf
+                    apx += tm * dx
+                    apz += tm * dz
+                    div += 2.0 * vf * (ui * dx + wi * dz)
+                    tw = phyd * vf  # only the hydrostatic part has no partner
+                else:  # Adami's walls enter the divergence with their own velocity, zero
+                    div += vf * (ui * dx + wi * dz)
+                    tw = p[j] * vf
                 pwx += tw * dx
                 pwz += tw * dz
         inv_ri = 1.0 / ri
