@@ -450,8 +450,11 @@ class FluidConfig:
 
     Attributes (SI):
         sound_speed: c0 of the weakly compressible model, m/s: a numerical
-            parameter, at least 10x the peak melt speed (checked every layer;
-            measured at dx = 7 um, 125 W: up to 11.6 m/s, so 150 m/s).
+            parameter, at least 10x the peak melt speed (checked every layer).
+            100 m/s: with mirror walls the studies' prints peak at 3.9-6.7 m/s,
+            and against 150 m/s (the value set when Adami's walls drove 11.6 m/s)
+            a 10-layer brick keeps its mean depth within 0.2 um on 0.65x the flow
+            steps (docs/thermofluid.md, "Sound speed").
         viscosity: Pa s (He, Fuerschbach and DebRoy 2003).
         surface_tension: N/m at the liquidus (Su, Li and Mills 2005).
         dsigma_dT: N/(m K), the Marangoni coefficient (He et al. 2003).
@@ -475,7 +478,7 @@ class FluidConfig:
             and pumps small liquid clusters up to the c0 check, docs/thermofluid.md).
     """
 
-    sound_speed: float = 150.0
+    sound_speed: float = 100.0
     viscosity: float = 6.7e-3
     surface_tension: float = 1.8
     dsigma_dT: float = -0.43e-3

@@ -330,8 +330,8 @@ def test_rate_coupling_conserves_energy_on_a_moving_hot_spot():
           f"liquid particles, peak {res['t_peak']:.0f} K, {res['v_peak']:.2f} m/s; thermal "
           f"balance residual {res['relative_residual']:.1e} of the input")
     assert res["n_liquid_max"] > 5 and res["v_peak"] > 0.1  # it melted and flowed
-    # ... and the walls did not pump the small pool: 0.41 m/s measured with mirror walls,
-    # 13.3 m/s with Adami's (docs/thermofluid.md)
+    # ... and the walls did not pump the small pool: 0.48 m/s measured with mirror walls
+    # (0.41 m/s at c0 = 150 m/s, where Adami's walls gave 13.3 m/s; docs/thermofluid.md)
     assert res["v_peak"] < 1.0
     assert res["flow_heat"] > 0
     assert res["relative_residual"] < 1e-12

@@ -17,7 +17,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from lpbf_env.config import make_config
+from lpbf_env.config import FluidConfig, make_config
 from lpbf_env.sph.dem import grain_particles
 from lpbf_env.sph.flow import FlowState, run
 from lpbf_env.sph.fluid import FLUID, WALL, FluidParams
@@ -263,7 +263,7 @@ def _grain_on_wall(model: str, t_end: float = 30e-6) -> tuple[float, float, floa
     mass = np.concatenate([np.full(n_d, 7900.0 * np.pi * r * r / n_d),
                            np.full(i.size, 7900.0 * dx * dx)])
     phase = np.concatenate([np.full(n_d, FLUID), np.full(i.size, WALL)]).astype(np.int8)
-    c0 = 60.0 if model == "csf" else 150.0
+    c0 = 60.0 if model == "csf" else FluidConfig().sound_speed  # the plant's
     st = FlowState(x=x, z=z, mass=mass, phase=phase, dx=dx, h=1.3 * dx,
                    params=FluidParams(sound_speed=c0, dsigma_dT=0.0, gravity=(0.0, 0.0),
                                       surface_model=model),
@@ -281,9 +281,10 @@ def test_molten_grain_wets_wall_pairwise():
     """With the pairwise force the grain wets the wall (contact angle 0: it spreads
     into a puddle) and stays on it: after 100 and 150 us (17 and 25 capillary times
     r / sqrt(sigma / (rho r)) = 5.9 us) its centre of mass sits on the wall (measured
-    3.3 um at both, with mirror walls; it started at 23.5 um, and was at 9.0 um after
-    60 us) and no particle is deeper than dx / 2 in it. The wall (350 um) is wider
-    than the puddle (291 um after 150 us), so liquid cannot run down its ends."""
+    4.0 and 3.6 um with mirror walls and the plant's c0 of 100 m/s, 3.3 um at both at
+    150 m/s; it started at 23.5 um, and was at 8.9 um after 60 us) and no particle is
+    deeper than dx / 2 in it. The wall (350 um) is wider than the puddle (205 um after
+    150 us; 291 um at 150 m/s), so liquid cannot run down its ends."""
     for t_end in (100e-6, 150e-6):
         _, zc, zmin = _grain_on_wall("pairwise", t_end)
         assert 0.0 < zc < 6e-6
