@@ -451,7 +451,7 @@ class FluidConfig:
     Attributes (SI):
         sound_speed: c0 of the weakly compressible model, m/s: a numerical
             parameter, at least 10x the peak melt speed (checked every layer).
-            100 m/s: with mirror walls the studies' prints peak at 3.9-6.7 m/s,
+            100 m/s: with mirror walls the studies' prints peak at 3.3-6.8 m/s,
             and against 150 m/s (the value set when Adami's walls drove 11.6 m/s)
             a 10-layer brick keeps its mean depth within 0.2 um on 0.65x the flow
             steps (docs/thermofluid.md, "Sound speed").

@@ -136,7 +136,7 @@ class FluidParams:
             driver, :func:`.stability.check_sound_speed`). Melt speeds in LPBF are
             about 1 m/s; 20 m/s is chosen for the verification problems (a
             numerical parameter, not the metal's sound speed). The plant takes
-            ``FluidConfig.sound_speed`` (100 m/s: its melt peaks at 3.9-6.7 m/s).
+            ``FluidConfig.sound_speed`` (100 m/s: its melt peaks at 3.3-6.8 m/s).
         eos_gamma: exponent of the Tait equation of state (1: linear law).
         viscosity: dynamic viscosity mu, Pa s. 6.7e-3 Pa s for liquid 304 near the
             liquidus, as used by He, Fuerschbach and DebRoy 2003 (J. Phys. D
