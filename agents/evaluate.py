@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,7 @@ from lpbf_env.io import atomic_write
 from lpbf_env.plots import plot_layer_averages, plot_time_series, save_figure
 from lpbf_env.rollout import EpisodeRecord, run_episode
 from lpbf_env.sph.stability import StabilityError
+from lpbf_env.warmup import warm_kernels
 
 ENV_IDS = {"brick": "LPBF-Brick-v0", "overhang": "LPBF-Overhang-v0"}
 
@@ -290,7 +292,9 @@ def evaluate_agents(agents: Mapping[str, str], geometries: Sequence[str] = ("bri
                        else Path(scratch))
             done = run_sweep(_episode_task, tasks, run_dir, backend=backend,
                              workers=processes, address=address, resume=run_dir.exists(),
-                             initializer=_single_thread_worker, progress=progress,
+                             initializer=_single_thread_worker,
+                             warmup=partial(warm_kernels, [t["env_kwargs"] for t in tasks]),
+                             progress=progress,
                              desc="evaluation prints", unit="print")
         for i, res in zip(todo, done, strict=True):
             keep(i, dict(res))

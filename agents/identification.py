@@ -13,6 +13,7 @@ import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ import numpy as np
 
 from agents.sweep import one_numba_thread, run_sweep
 from lpbf_env.io import atomic_write, code_version, dumps, is_jsonable, utc_now
+from lpbf_env.warmup import warm_kernels
 
 _DATA_FORMAT = "lpbf-gym identification data v1"
 
@@ -343,7 +345,8 @@ def generate_dataset(
         raise ValueError(f"n_prints={n_prints} must be at least 1")
     tasks = [{"print_index": p, "seed": seed, "env_kwargs": env_kwargs} for p in range(n_prints)]
     sweep = {"backend": backend, "workers": processes, "address": address,
-             "initializer": one_numba_thread, "progress": progress,
+             "initializer": one_numba_thread, "warmup": partial(warm_kernels, [env_kwargs]),
+             "progress": progress,
              "desc": "identification prints", "unit": "print"}
     if run_dir is None:
         with tempfile.TemporaryDirectory(prefix="identification_") as tmp:

@@ -49,6 +49,7 @@ import lpbf_env  # noqa: F401  (registers the envs)
 from agents.base import BaseAgent
 from agents.wrappers import KnotPowerAction, LayerObservation, knots_to_profile, layer_features
 from lpbf_env.config import ProcessConfig
+from lpbf_env.warmup import warm_kernels
 
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "data" / "rl"
 """The shipped policy (SAC on the brick)."""
@@ -206,6 +207,9 @@ def make_vec_env(env_id: str, env_kwargs: Mapping[str, Any], wrapper: Mapping[st
            for i in range(n_envs)]
     if monitor_dir is not None:
         monitor_dir.mkdir(parents=True, exist_ok=True)
+    if n_envs > 1:
+        # the subprocesses would compile the plant at the same time (lpbf_env.warmup)
+        warm_kernels([env_kwargs])
     venv = SubprocVecEnv(fns, start_method="spawn") if n_envs > 1 else DummyVecEnv(fns)
     venv.seed(seed)
     return venv

@@ -258,6 +258,7 @@ def run_sweep(
     address: str | None = None,
     resume: bool = False,
     initializer: Callable[[], None] | None = None,
+    warmup: Callable[[], Any] | None = None,
     progress: bool = True,
     desc: str = "sweep",
     unit: str = "task",
@@ -276,6 +277,12 @@ def run_sweep(
         back, not run); without it an existing sweep in ``run_dir`` is an error.
     :param initializer: called once in each worker process before its first task
         (not when the tasks run in this process: ``workers=1``, or one task left).
+    :param warmup: called once in this process before workers start, when tasks are
+        left and they run in other processes on this machine (``workers > 1``, or a
+        local Ray instance), e.g. :func:`lpbf_env.warmup.warm_kernels` for the plants
+        of the tasks: workers then read compiled kernels from the cache instead of
+        compiling them at the same time, which Numba's unlocked cache index does not
+        survive (:mod:`lpbf_env.warmup`).
     :param progress: show a tqdm bar over tasks.
     :param desc: label of the bar. :param unit: what the bar counts.
     :return: the results of all tasks in task order, as read back from their files
@@ -308,6 +315,9 @@ def run_sweep(
         write_result(result_path(run_dir, i), i, keys[i], result)
         bar.update(1)
 
+    parallel = len(pending) > 1 and (workers > 1 if backend == "process" else address is None)
+    if warmup is not None and parallel:
+        warmup()
     try:
         if pending and backend == "process":
             _run_process(fn, pending, tasks, workers, initializer, on_result)

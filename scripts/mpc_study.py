@@ -239,6 +239,9 @@ def main() -> None:
         else:
             import multiprocessing
 
+            from lpbf_env.warmup import warm_kernels
+
+            warm_kernels()  # the studies' plant (thermal, packing), compiled once here
             ctx = multiprocessing.get_context("spawn")
             with ctx.Pool(args.processes, initializer=_worker_init) as pool:
                 for res in pool.imap_unordered(run_job, jobs, chunksize=1):

@@ -58,6 +58,24 @@ def test_spawn_pool_equals_inline(tmp_path):
     _same(inline, pool)
 
 
+def test_warmup_runs_in_the_parent_only_before_workers(tmp_path):
+    calls = []
+
+    def warm():
+        # the tasks' results must not exist yet: the warm-up comes before the workers
+        calls.append(sorted(p.name for p in (tmp_path / "b").glob("task_*.npz")))
+
+    run_sweep(sweep_tasks.noisy_task, _tasks(3), tmp_path / "a", workers=1, warmup=warm,
+              progress=False)
+    assert calls == []  # no worker processes: nothing to warm
+    run_sweep(sweep_tasks.noisy_task, _tasks(3), tmp_path / "b", workers=2, warmup=warm,
+              progress=False)
+    assert calls == [[]]
+    run_sweep(sweep_tasks.noisy_task, _tasks(3), tmp_path / "b", workers=2, warmup=warm,
+              resume=True, progress=False)
+    assert len(calls) == 1  # all finished: no workers start
+
+
 def test_existing_sweep_needs_resume_and_the_same_tasks(tmp_path):
     run_sweep(sweep_tasks.noisy_task, _tasks(2), tmp_path, workers=1, progress=False)
     with pytest.raises(FileExistsError, match="resume"):
