@@ -54,6 +54,10 @@ POWDER_MODELS = ("packing", "rainfall")
 SIDE_WALLS = ("hold", "delete")
 """What the rainfall DEM's side walls do with a grain (``PowderConfig.side_walls``)."""
 
+CONTACT_MODELS = ("particle", "grain")
+"""Heat flow inside the thermo-fluid fidelity's resolved powder grains
+(``PowderConfig.contact_model``)."""
+
 
 # Fields that must be > 0, in [0, 1] (fractions), or >= 0; every number must be finite.
 _POSITIVE = ("density", "k0", "cp0", "solidus", "liquidus", "absorptivity", "beam_radius",
@@ -360,6 +364,17 @@ class PowderConfig:
             ``"delete"``, the paper's reading, a grain whose centre leaves the
             substrate's ends is deleted (frictionless grains then run off the
             part's ends layer after layer, see :mod:`lpbf_env.sph.powder`).
+        contact_model: rainfall on the thermo-fluid fidelity (the one that
+            resolves grains; the thermal fidelity lays the bed as rows, to which
+            this does not apply): where the bed's low conductivity
+            (``MaterialConfig.powder_conductivity_ratio``) sits. ``"grain"``
+            (default): only between grains and between a grain and the part; the
+            particles of one grain are one piece of metal and conduct with the
+            bulk values. The settled bed's effective conductivity is then
+            0.010-0.022 of the bulk at dx = 4-10 um, inside the published 0.01-0.03
+            (Rombouts et al. 2005). ``"particle"``: in every pair with an unmelted
+            powder particle, also inside a grain (the earlier model), 0.0059-0.0089
+            (``python scripts/bed_conductivity.py``; docs/thermofluid.md).
     """
 
     model: str = "packing"
@@ -376,6 +391,7 @@ class PowderConfig:
     settle_time: float = 1.0
     ke_tolerance: float = 1e-4
     side_walls: str = "hold"
+    contact_model: str = "grain"
 
     def __post_init__(self) -> None:
         if self.model not in POWDER_MODELS:
@@ -384,6 +400,9 @@ class PowderConfig:
         if self.side_walls not in SIDE_WALLS:
             raise ValueError(f"side_walls={self.side_walls!r} unknown; choose one of "
                              f"{SIDE_WALLS}")
+        if self.contact_model not in CONTACT_MODELS:
+            raise ValueError(f"contact_model={self.contact_model!r} unknown; choose one of "
+                             f"{CONTACT_MODELS}")
         _check_numbers(self)
         if not 0.0 <= self.diameter_std < 0.5:
             raise ValueError(f"diameter_std={self.diameter_std} must be in [0, 0.5)")

@@ -95,11 +95,12 @@ def bench(problem: str, n: int, steps: int) -> dict:
     T = np.full(size, 300.0)
     kk = np.full(size, 20.0)
     kind = np.full(size, SOLID, dtype=np.int8)
-    conduction_update(st.indptr, st.indices, G, T, kk, st.mass, kind, mat, 1e-9, H)
+    no_grain = np.full(size, -1, dtype=np.int32)
+    conduction_update(st.indptr, st.indices, G, T, kk, st.mass, kind, no_grain, mat, 1e-9, H)
     reps = 20 * steps
     t0 = time.perf_counter()
     for _ in range(reps):
-        conduction_update(st.indptr, st.indices, G, T, kk, st.mass, kind, mat, 1e-9, H)
+        conduction_update(st.indptr, st.indices, G, T, kk, st.mass, kind, no_grain, mat, 1e-9, H)
     t_cond = (time.perf_counter() - t0) / reps
     return {"problem": problem, "particles": int(size), "fluid": int(st.fluid.sum()),
             "threads": numba.get_num_threads(),

@@ -1,7 +1,8 @@
-"""Run the thermo-fluid plant (in development) layer by layer and report what it does.
+"""Run the thermo-fluid plant layer by layer and report what it does.
 
     python scripts/thermofluid_probe.py --dx 7 --n-layers 2 --out runs/thermofluid_probe.json
     python scripts/thermofluid_probe.py --dx 7 --n-layers 2 --fluid surface_tension=0,dsigma_dT=0
+    python scripts/thermofluid_probe.py --dx 7 --n-layers 10 --contact-model grain
 
 Prints a 125 W brick with ``powder="rainfall"`` on
 :class:`lpbf_env.sph.thermofluid.ThermoFluidPlant` and reports per layer: wall
@@ -11,7 +12,8 @@ ran flow, the largest flow set (particles and share), the peak melt speed
 (m/s), the mean depth (um), the part's median top against the recoat plane
 (um, the consolidation), and the energy balance (thermal residual relative to
 the laser input; mechanical ledger). ``--fluid`` overrides
-:class:`lpbf_env.config.FluidConfig` fields (``key=value,...``). A run that
+:class:`lpbf_env.config.FluidConfig` fields (``key=value,...``); ``--contact-model``
+sets ``PowderConfig.contact_model`` (heat flow inside the grains). A run that
 diverges reports the :class:`lpbf_env.sph.stability.StabilityError` (layer,
 step, limit, particle) in the JSON instead of stopping without a record.
 Results go to JSON (``--out``) and a printed table.
@@ -46,10 +48,13 @@ def main() -> None:
     ap.add_argument("--power", type=float, default=125.0, help="laser power, W")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--fluid", default="", help="FluidConfig overrides, key=value,...")
+    ap.add_argument("--contact-model", default="particle",
+                    help="PowderConfig.contact_model: particle or grain")
     ap.add_argument("--out", default="runs/thermofluid_probe.json")
     args = ap.parse_args()
     fluid = _overrides(args.fluid)
-    cfg = make_config(dx=args.dx * 1e-6, n_layers=args.n_layers, powder="rainfall", **fluid)
+    cfg = make_config(dx=args.dx * 1e-6, n_layers=args.n_layers, fidelity="thermofluid",
+                      powder={"model": "rainfall", "contact_model": args.contact_model}, **fluid)
     plant = ThermoFluidPlant(cfg)
     plant.reset(seed=args.seed)
     rows, error = [], None
@@ -80,6 +85,7 @@ def main() -> None:
               f"{plant.recoat_level * 1e6:>8.1f} {eb['relative_residual']:>9.1e}")
     out = {"created": utc_now(), "code_version": code_version(), "dx_m": args.dx * 1e-6,
            "power_W": args.power, "seed": args.seed, "fluid_overrides": fluid,
+           "contact_model": args.contact_model,
            "layers": rows, "diverged": error}
     with atomic_write(Path(args.out)) as tmp:
         Path(tmp).write_text(dumps(out))

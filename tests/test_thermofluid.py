@@ -301,13 +301,15 @@ def test_molten_grain_stays_on_wall_csf():
 
 
 def test_bed_conductivity():
-    """The steady conduction through powder particles between two bulk plates: on a
+    """contact_model="particle". The steady conduction through powder particles between
+    two bulk plates: on a
     lattice slab it is the powder's conductivity (ratio x bulk) within 1 % (measured
     0.995, the plate contacts); on a settled rainfall bed it lies under the parallel
     (Wiener) bound phi x ratio x bulk of its solid fraction phi, and above zero."""
     from lpbf_env.sph.bed_conductivity import bed_conductivity, slab_conductivity
 
-    cfg = make_config(dx=7e-6, powder="rainfall")
+    cfg = make_config(dx=7e-6, fidelity="thermofluid",
+                      powder={"model": "rainfall", "contact_model": "particle"})
     k_bulk = cfg.material.k0 + cfg.material.k1 * 300.0
     k_powder = cfg.material.powder_conductivity_ratio * k_bulk
     dx, width, height = 7e-6, 0.3e-3, 0.14e-3
@@ -319,3 +321,33 @@ def test_bed_conductivity():
     bed = bed_conductivity(cfg, seed=0)
     assert 0.6 < bed["solid_fraction"] < 0.8
     assert 0.0 < bed["k_eff"] < bed["solid_fraction"] * k_powder
+
+
+def test_bed_conductivity_with_bulk_grains_is_in_the_published_range():
+    """contact_model="grain" (bulk metal inside a grain, the powder's conductivity only
+    across contacts): in a lattice slab that is one grain the thermal resistance grows
+    with the height at the bulk's 1 / k within 1 % (measured 1.0072 / k between
+    heights of 70, 140 and 280 um; the plate contacts add a constant); settled beds at
+    dx = 7 and 10 um (measured 0.0199 and 0.0101 of the bulk, seed 0) lie inside the
+    0.01-0.03 published for loose metal powder in an inert gas (Rombouts et al. 2005),
+    where the per-particle model gives 0.0083 and 0.0059."""
+    from lpbf_env.sph.bed_conductivity import bed_conductivity, slab_conductivity
+
+    powder = {"model": "rainfall", "contact_model": "grain"}
+    cfg = make_config(dx=7e-6, fidelity="thermofluid", powder=powder)
+    k_bulk = cfg.material.k0 + cfg.material.k1 * 300.0
+    dx, width = 7e-6, 0.3e-3
+    resistance = []  # height / k_eff, (m^2 K)/W
+    for height in (0.07e-3, 0.14e-3, 0.28e-3):
+        i, k = np.meshgrid(np.arange(round(width / dx)), np.arange(round(height / dx)),
+                           indexing="ij")
+        k_slab = slab_conductivity((i.ravel() + 0.5) * dx, (k.ravel() + 0.5) * dx, cfg,
+                                   width, height, np.zeros(i.size, dtype=int))
+        resistance.append((height, height / k_slab))
+    for (h1, r1), (h2, r2) in zip(resistance, resistance[1:], strict=False):
+        assert (r2 - r1) / (h2 - h1) * k_bulk == pytest.approx(1.0, abs=0.01)
+    for dx in (7e-6, 10e-6):
+        bed = bed_conductivity(make_config(dx=dx, fidelity="thermofluid", powder=powder), 0)
+        assert 0.01 <= bed["ratio_to_bulk"] <= 0.03
+    with pytest.raises(ValueError, match="contact_model"):
+        make_config(powder={"model": "rainfall", "contact_model": "gas"})

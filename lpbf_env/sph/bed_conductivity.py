@@ -2,7 +2,9 @@
 
 The thermo-fluid fidelity fills each DEM grain with particles at dx; a pair of
 particles within 2h conducts, at ``powder_conductivity_ratio`` times the bulk
-when one of them is unmelted powder (:mod:`.thermofluid`). This module measures
+when one of them is unmelted powder (:mod:`.thermofluid`), except, with
+``PowderConfig.contact_model="grain"``, a pair inside one grain, which conducts
+with the bulk values (:func:`.thermal.pair_conductivity`). This module measures
 what that gives for a whole bed: a bed is settled in a closed box on a flat
 plate, cut at one grain diameter below its top, and held between two lattice
 plates of bulk metal at temperatures 1 and 0 (the bottom plate's top face at
@@ -30,10 +32,12 @@ from .thermal import pair_coefficients
 
 
 def slab_conductivity(x: np.ndarray, z: np.ndarray, cfg: PlantConfig, width: float,
-                      height: float) -> float:
+                      height: float, grain: np.ndarray | None = None) -> float:
     """k_eff (W/(m K)) of powder particles at (x, z) (m) between a hot plate below
     z = 0 and a cold plate above z = ``height``, both ``width`` (m) wide (lattice
-    rows of bulk metal on columns of dx); every particle of volume dx^2."""
+    rows of bulk metal on columns of dx); every particle of volume dx^2. ``grain``:
+    each particle's grain (pairs inside one conduct with the bulk values), or None
+    (every pair with a powder particle at the powder's conductivity)."""
     dx, h = cfg.resolution.dx, cfg.resolution.h
     mat = cfg.material
     ncol = int(round(width / dx))
@@ -50,6 +54,10 @@ def slab_conductivity(x: np.ndarray, z: np.ndarray, cfg: PlantConfig, width: flo
     k = np.where(kind == 0, mat.powder_conductivity_ratio * k_bulk, k_bulk)
     owner = np.repeat(np.arange(xs.size), np.diff(indptr))
     w = 4.0 * G * k[owner] * k[indices] / (k[owner] + k[indices])  # W/(m K) per pair
+    if grain is not None:
+        g = np.concatenate([np.asarray(grain), np.full(2 * cx.size, -1)])
+        same = (g[owner] >= 0) & (g[owner] == g[indices])
+        w[same] = 2.0 * G[same] * k_bulk
     A = sp.csr_matrix((w, indices, indptr), shape=(xs.size, xs.size))
     T = np.where(kind == 1, 1.0, 0.0)
     free = np.flatnonzero(kind == 0)
@@ -67,23 +75,27 @@ def bed_conductivity(cfg: PlantConfig, seed: int = 0, width: float = 0.6e-3,
                      depth: float = 0.2e-3) -> dict:
     """Settle a bed ``depth`` (m) deep in a closed box ``width`` (m) wide, fill its grains
     at dx, cut it one grain diameter below the top, and return k_eff (W/(m K)), its
-    ratio to the bulk at 300 K and the bed's solid fraction (-)."""
+    ratio to the bulk at 300 K and the bed's solid fraction (-), under the heat-flow model
+    of ``cfg.powder.contact_model``."""
     dx = cfg.resolution.dx
     ncol = int(round(width / dx))
     sx = (np.arange(ncol) + 0.5) * dx
     bed = settle_layer(np.random.default_rng(seed), sx, np.full(ncol, -0.5 * dx),
                        np.full(ncol, 0.5 * dx), depth, width, cfg.powder,
                        cfg.material.density, dx, closed_box=True)
-    xs, zs = [], []
-    for xc, zc, r, th in zip(bed.x, bed.z, bed.radius, bed.theta, strict=True):
+    xs, zs, gs = [], [], []
+    for g, (xc, zc, r, th) in enumerate(zip(bed.x, bed.z, bed.radius, bed.theta, strict=True)):
         off = grain_particles(float(r), dx)
         c, s = math.cos(th), math.sin(th)
         xs.append(xc + c * off[:, 0] - s * off[:, 1])
         zs.append(zc + s * off[:, 0] + c * off[:, 1])
-    x, z = np.concatenate(xs), np.concatenate(zs)
+        gs.append(np.full(off.shape[0], g))
+    x, z, grain = np.concatenate(xs), np.concatenate(zs), np.concatenate(gs)
     height = depth - cfg.powder.grain_diameter
     keep = z < height
-    k_eff = slab_conductivity(x[keep], z[keep], cfg, width, height)
+    by_grain = cfg.powder.contact_model == "grain"
+    k_eff = slab_conductivity(x[keep], z[keep], cfg, width, height,
+                              grain[keep] if by_grain else None)
     k_bulk = cfg.material.k0 + cfg.material.k1 * 300.0
     return {"k_eff": k_eff, "ratio_to_bulk": k_eff / k_bulk, "grains": bed.n,
             "particles": int(keep.sum()),

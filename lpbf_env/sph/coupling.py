@@ -132,12 +132,14 @@ def moving_hot_spot(n: int = 24, dx: float = 7e-6, t_end: float = 6e-5, power: f
     flow_steps = []
     v_peak = 0.0
     n_liquid = 0
+    no_grain = np.full(st.x.size, -1, dtype=np.int32)  # a lattice: no resolved grains
     for s in range(n_th):
         update_properties(st.H, kind, mat, T, kk)
         # conduction on the current positions: the thermal fidelity's kernel
         vol = np.where(st.phase == FLUID, st.mass / st.rho, st.mass / material.density)
         G = pair_coefficients(st.x, st.z, vol, st.indptr, st.indices, h) / c_lap
-        conduction_update(st.indptr, st.indices, G, T, kk, st.mass, kind, mat, dt_th, st.H)
+        conduction_update(st.indptr, st.indices, G, T, kk, st.mass, kind, no_grain, mat, dt_th,
+                          st.H)
         xs = speed * (s + 0.5) * dt_th + 4 * dx
         heat_in += deposit_gaussian(st.x, st.z, st.mass, xs, n * dx, radius, power, dt_th, st.H)
         stop_heat += _phases(st, mat)

@@ -50,7 +50,7 @@ def _check(T, kind, t_lo, t_hi):
 
 
 @nb.njit(cache=True)
-def advance(H, T, k, kind, mass, z, ix, iz, indptr, indices, G, fixed_idx, top_idx, col_x,
+def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx, top_idx, col_x,
             col_ptr, mat, dt, n_steps, t0, x_laser0, speed, line_power, beam_radius, beta, dx,
             emissivity, h_conv, t_amb, trace_stride, step0, trace, trace_pos, t_lo, t_hi,
             check_every, energy):
@@ -70,7 +70,7 @@ def advance(H, T, k, kind, mass, z, ix, iz, indptr, indices, G, fixed_idx, top_i
             if status != OK:
                 return status, bad, gstep, trace_pos
         energy[2] += dt * fixed_boundary_power(fixed_idx, indptr, indices, G, T, k, kind, mat)
-        conduction_update(indptr, indices, G, T, k, mass, kind, mat, dt, H)
+        conduction_update(indptr, indices, G, T, k, mass, kind, grain, mat, dt, H)
         xl = x_laser0 + speed * (s + 0.5) * dt
         energy[0] += dt * laser_deposit(xl, line_power, beam_radius, beta, dx, col_x, col_ptr,
                                         z, kind, mass, dt, H)
@@ -95,7 +95,7 @@ def advance_set(parts, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius,
     depth from (default the particles' z; moving particles pass their metal heights,
     :meth:`.thermofluid.MovingParticleSet._heights`)."""
     return advance(
-        parts.H, parts.T, parts.k, parts.kind, parts.mass,
+        parts.H, parts.T, parts.k, parts.kind, parts.grain, parts.mass,
         parts.z if z_laser is None else z_laser, parts.ix, parts.iz,
         parts.indptr, parts.indices, parts.G, parts.fixed_idx, parts.top_idx, parts.col_x,
         parts.col_ptr, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius, beta,

@@ -57,6 +57,8 @@ class ParticleSet:
     iz: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     kind: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
     layer: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int16))
+    # resolved powder grain of each particle, -1 for none (conduction inside a grain)
+    grain: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int32))
     H: np.ndarray = field(default_factory=lambda: np.zeros(0))
     mass: np.ndarray = field(default_factory=lambda: np.zeros(0))
     vol: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -88,6 +90,7 @@ class ParticleSet:
         self.z = np.concatenate([self.z, (iz + 0.5) * self.dx + self.z0])
         self.kind = np.concatenate([self.kind, np.full(n, kind, dtype=np.int8)])
         self.layer = np.concatenate([self.layer, np.full(n, layer, dtype=np.int16)])
+        self.grain = np.concatenate([self.grain, np.full(n, -1, dtype=np.int32)])
         self.H = np.concatenate([self.H, np.full(n, H)])
         self.mass = np.concatenate([self.mass, np.full(n, density * vol)])
         self.vol = np.concatenate([self.vol, np.full(n, vol)])
@@ -101,7 +104,7 @@ class ParticleSet:
         return np.lexsort((self.iz, self.ix))
 
     def _apply_order(self, order: np.ndarray) -> None:
-        for name in ("x", "z", "ix", "iz", "kind", "layer", "H", "mass", "vol"):
+        for name in ("x", "z", "ix", "iz", "kind", "layer", "grain", "H", "mass", "vol"):
             setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
 
     def _list_radius(self) -> float:

@@ -146,34 +146,39 @@ def pair_coefficients_rows(x, z, vol, indptr, indices, h, rows, scale, G):
 
 
 @nb.njit(cache=True, inline="always")
-def pair_conductivity(ki, kj, Ti, Tj, powder_i, powder_j, m):
+def pair_conductivity(ki, kj, Ti, Tj, powder_i, powder_j, same_grain, m):
     """Half the harmonic mean k_i k_j / (k_i + k_j), W/(m K), of a pair.
 
     The loose bed's low conductivity applies between powder and anything that
     is not molten; where one side of a powder pair holds liquid (T above the
     solidus) the melt wets the grain and the pair conducts with the bulk
-    values. Symmetric in (i, j), so the pairwise fluxes still cancel.
+    values. Two particles of one resolved grain (``same_grain``, the thermo-fluid
+    fidelity's ``contact_model="grain"``) are one piece of metal and conduct with
+    the bulk values too. Symmetric in (i, j), so the pairwise fluxes still cancel.
     """
-    if (powder_i or powder_j) and (Ti > m[_TS] or Tj > m[_TS]):
+    if same_grain or ((powder_i or powder_j) and (Ti > m[_TS] or Tj > m[_TS])):
         ki = m[_K0] + m[_K1] * Ti
         kj = m[_K0] + m[_K1] * Tj
     return ki * kj / (ki + kj)
 
 
 @nb.njit(cache=True, parallel=True)
-def conduction_update(indptr, indices, G, T, k, mass, kind, m, dt, H):
-    """Forward-Euler conduction update of H (J/kg) for every non-fixed particle."""
+def conduction_update(indptr, indices, G, T, k, mass, kind, grain, m, dt, H):
+    """Forward-Euler conduction update of H (J/kg) for every non-fixed particle.
+    ``grain``: the resolved powder grain a particle belongs to, or -1 (lattice
+    particles, and every particle unless ``PowderConfig.contact_model="grain"``)."""
     for i in nb.prange(H.shape[0]):
         if kind[i] == FIXED:
             continue
         ki = k[i]
         Ti = T[i]
         pi = kind[i] == POWDER
+        gi = grain[i]
         acc = 0.0
         for p in range(indptr[i], indptr[i + 1]):
             j = indices[p]
-            acc += G[p] * pair_conductivity(ki, k[j], Ti, T[j], pi, kind[j] == POWDER, m) \
-                * (T[j] - Ti)
+            acc += G[p] * pair_conductivity(ki, k[j], Ti, T[j], pi, kind[j] == POWDER,
+                                            gi >= 0 and grain[j] == gi, m) * (T[j] - Ti)
         H[i] += dt * 4.0 * acc / mass[i]
 
 
@@ -187,8 +192,9 @@ def fixed_boundary_power(fixed_idx, indptr, indices, G, T, k, kind, m):
         Ti = T[i]
         for p in range(indptr[i], indptr[i + 1]):
             j = indices[p]
+            # the base plate belongs to no grain
             total += 4.0 * G[p] * pair_conductivity(ki, k[j], Ti, T[j], False,
-                                                    kind[j] == POWDER, m) * (T[j] - Ti)
+                                                    kind[j] == POWDER, False, m) * (T[j] - Ti)
     return total
 
 

@@ -22,10 +22,13 @@ contract are the thermal fidelity's):
   pair of particles within the kernel support 2h conducts, and a pair with a
   loose-powder particle that is not molten conducts at
   ``MaterialConfig.powder_conductivity_ratio`` times the bulk; grains further
-  apart than 2h exchange nothing (no gas phase). Inside an unmelted grain the
-  same ratio applies (the kind is per particle, not per pair), which slows the
-  heating of a grain's interior; a grain's particle melts once, becomes part of
-  the solid and conducts with the bulk from then on.
+  apart than 2h exchange nothing (no gas phase). Inside a grain the particles
+  are one piece of metal and conduct with the bulk values (each particle carries
+  its grain's label, ``ParticleSet.grain``; ``PowderConfig.contact_model="grain"``),
+  so the low conductivity sits at the contacts: the settled bed then conducts at
+  0.010-0.022 of the bulk (dx = 4-10 um), inside the published 0.01-0.03
+  (:mod:`.bed_conductivity`). A grain's particle melts once, becomes part of the
+  solid and conducts with the bulk from then on.
 * **Flow only where there is liquid**: after each thermal step (the
   conduction limit) the particles with a fraction of fluid above zero, and
   every particle within 2h plus a skin plus the distance the melt can travel in
@@ -124,11 +127,14 @@ class MovingParticleSet(ParticleSet):
         self._grow(self.n - n0)
 
     def add_points(self, x: np.ndarray, z: np.ndarray, kind: int, layer: int, H: float,
-                   mass: np.ndarray, density: float) -> None:
+                   mass: np.ndarray, density: float, grain: np.ndarray | None = None) -> None:
         """Append particles at (x, z) (m) with masses ``mass`` (kg/m) and enthalpy H
-        (J/kg), at rest; their volume is mass / ``density`` (m^2)."""
+        (J/kg), at rest; their volume is mass / ``density`` (m^2). ``grain``: the
+        grain each belongs to (default -1, none)."""
         x = np.asarray(x, dtype=np.float64)
         n = x.size
+        self.grain = np.concatenate([self.grain, np.full(n, -1, dtype=np.int32) if grain is None
+                                     else np.asarray(grain, dtype=np.int32)])
         self.x = np.concatenate([self.x, x])
         self.z = np.concatenate([self.z, np.asarray(z, dtype=np.float64)])
         self.ix = np.concatenate([self.ix, np.zeros(n, dtype=np.int32)])
@@ -245,6 +251,7 @@ class ThermoFluidPlant(ThermalPlant):
 
     # ------------------------------------------------------------------ setup
     def reset(self, seed=None) -> float:
+        self._n_grains = 0
         theta = super().reset(seed)
         self.particles.rho0 = self.cfg.material.density
         self.particles.rho[:] = self.cfg.material.density
@@ -260,19 +267,23 @@ class ThermoFluidPlant(ThermalPlant):
                            closed_box=cfg.powder.side_walls == "hold")
         self.recoat_level = level
         self.beds.append(bed)
-        xs, zs, ms = [], [], []
+        xs, zs, ms, gs = [], [], [], []
         rho = cfg.material.density
+        by_grain = cfg.powder.contact_model == "grain"
         for xc, zc, r, th in zip(bed.x, bed.z, bed.radius, bed.theta, strict=True):
             off = grain_particles(float(r), parts.dx)
             c, s = math.cos(th), math.sin(th)
             xs.append(xc + c * off[:, 0] - s * off[:, 1])
             zs.append(zc + s * off[:, 0] + c * off[:, 1])
             ms.append(np.full(off.shape[0], rho * math.pi * r * r / off.shape[0]))
+            # a label no other grain of any layer has (-1: conduction per particle)
+            gs.append(np.full(off.shape[0], self._n_grains if by_grain else -1))
+            self._n_grains += 1
         h_powder = float(enthalpy(p.ambient_temperature, self.mat))
         if xs:
             mass = np.concatenate(ms)
             parts.add_points(np.concatenate(xs), np.concatenate(zs), POWDER, self.layer,
-                             h_powder, mass, rho)
+                             h_powder, mass, rho, np.concatenate(gs))
         else:
             mass = np.zeros(0)
         parts.rebuild()
