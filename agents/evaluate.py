@@ -193,6 +193,15 @@ class _TimedAgent:
 _AGENT_CACHE: dict[str, Any] = {}
 
 
+def _warm_up(tasks: Sequence[Mapping[str, Any]]) -> None:
+    """Compile, in this process, the kernels the workers of ``tasks`` will run: the
+    plants' (:func:`lpbf_env.warmup.warm_kernels`) and each agent's (the LPV-MPC's
+    fast path is Numba too), the latter on a two-layer thermal brick at dx = 18 um."""
+    warm_kernels([t["env_kwargs"] for t in tasks])
+    for spec in dict.fromkeys(t["spec"] for t in tasks):
+        run_episode(make_env("brick", dx=18e-6, n_layers=2), make_agent(spec), seed=0)
+
+
 def _episode_job(job: tuple[str, str, str, str, dict[str, Any], int]) -> dict[str, Any]:
     """One print of one agent (module level: runs in spawned workers)."""
     label, spec, geometry, fid_label, env_kwargs, seed = job
@@ -293,7 +302,7 @@ def evaluate_agents(agents: Mapping[str, str], geometries: Sequence[str] = ("bri
             done = run_sweep(_episode_task, tasks, run_dir, backend=backend,
                              workers=processes, address=address, resume=run_dir.exists(),
                              initializer=_single_thread_worker,
-                             warmup=partial(warm_kernels, [t["env_kwargs"] for t in tasks]),
+                             warmup=partial(_warm_up, tasks),
                              progress=progress,
                              desc="evaluation prints", unit="print")
         for i, res in zip(todo, done, strict=True):

@@ -45,3 +45,26 @@ def test_warm_kernels_leaves_nothing_to_compile(tmp_path):
     saved = [line for line in other.splitlines() if "data saved" in line]
     assert not saved, f"compiled after the warm-up: {saved[:5]}"
     assert other.count("data loaded") > 10  # and read it back
+
+
+WARM_EVAL = """
+from agents.evaluate import _warm_up
+_warm_up([{"spec": "mpc", "env_kwargs": {"dx": 18e-6, "n_layers": 2}}])
+"""
+
+EVAL = """
+from agents.evaluate import evaluate_agents
+evaluate_agents({"LPV-MPC": "mpc"}, geometries=("overhang",), seeds=(1,), processes=1,
+                fidelities={"thermal": {"fidelity": "thermal", "dx": 14e-6}},
+                progress=False, n_layers=3)
+"""
+
+
+def test_evaluation_warm_up_compiles_the_agents_too(tmp_path):
+    """The evaluation's warm-up also compiles the LPV-MPC's Numba fast path, which its
+    workers would otherwise compile at the same time."""
+    warm = _numba_log(WARM_EVAL, tmp_path, threads=1)
+    assert warm.count("data saved") > 20
+    other = _numba_log(EVAL, tmp_path, threads=1)
+    saved = [line for line in other.splitlines() if "data saved" in line]
+    assert not saved, f"compiled after the warm-up: {saved[:5]}"
