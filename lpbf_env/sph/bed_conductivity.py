@@ -17,14 +17,12 @@ directly, and k_eff = Q H / (Delta T W) with Q the heat leaving the hot plate
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..config import PlantConfig
-from .dem import grain_particles, settle_layer
+from .dem import bed_particles, settle_layer
 from .kernels import SUPPORT
 from .neighbors import build_csr
 from .particles import lattice_laplacian_constant
@@ -83,14 +81,7 @@ def bed_conductivity(cfg: PlantConfig, seed: int = 0, width: float = 0.6e-3,
     bed = settle_layer(np.random.default_rng(seed), sx, np.full(ncol, -0.5 * dx),
                        np.full(ncol, 0.5 * dx), depth, width, cfg.powder,
                        cfg.material.density, dx, closed_box=True)
-    xs, zs, gs = [], [], []
-    for g, (xc, zc, r, th) in enumerate(zip(bed.x, bed.z, bed.radius, bed.theta, strict=True)):
-        off = grain_particles(float(r), dx)
-        c, s = math.cos(th), math.sin(th)
-        xs.append(xc + c * off[:, 0] - s * off[:, 1])
-        zs.append(zc + s * off[:, 0] + c * off[:, 1])
-        gs.append(np.full(off.shape[0], g))
-    x, z, grain = np.concatenate(xs), np.concatenate(zs), np.concatenate(gs)
+    x, z, grain = bed_particles(bed, dx)
     height = depth - cfg.powder.grain_diameter
     keep = z < height
     by_grain = cfg.powder.contact_model == "grain"

@@ -490,6 +490,22 @@ def grain_particles(radius: float, dx: float) -> np.ndarray:
     return pts * (rho / np.sqrt((pts ** 2).sum(axis=1)).max())
 
 
+def bed_particles(bed: Bed, dx: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The SPH particles of every grain of ``bed`` in the world frame: x, z (m) and the
+    index of the grain each belongs to (:func:`grain_particles`, turned by the grain's
+    angle theta and moved to its centre)."""
+    xs, zs, gs = [], [], []
+    for g, (xc, zc, r, th) in enumerate(zip(bed.x, bed.z, bed.radius, bed.theta, strict=True)):
+        off = grain_particles(float(r), dx)
+        c, s = math.cos(th), math.sin(th)
+        xs.append(xc + c * off[:, 0] - s * off[:, 1])
+        zs.append(zc + s * off[:, 0] + c * off[:, 1])
+        gs.append(np.full(off.shape[0], g, dtype=np.int64))
+    if not xs:
+        return np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64)
+    return np.concatenate(xs), np.concatenate(zs), np.concatenate(gs)
+
+
 def rim_particles(radius: float, dx: float) -> np.ndarray:
     """The particles of :func:`grain_particles` on the grain's boundary (a lattice
     neighbour missing), those that can touch the part (m, shape (k, 2))."""

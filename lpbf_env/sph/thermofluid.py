@@ -61,7 +61,7 @@ from scipy.spatial import cKDTree
 from ..config import PlantConfig
 from ..geometry import Geometry
 from .cells import DEFAULT_SKIN
-from .dem import exposed_surface, grain_particles, settle_layer
+from .dem import bed_particles, exposed_surface, settle_layer
 from .flow import (
     E_DAMPING,
     E_SURFACE_WORK,
@@ -267,25 +267,18 @@ class ThermoFluidPlant(ThermalPlant):
                            closed_box=cfg.powder.side_walls == "hold")
         self.recoat_level = level
         self.beds.append(bed)
-        xs, zs, ms, gs = [], [], [], []
         rho = cfg.material.density
-        by_grain = cfg.powder.contact_model == "grain"
-        for xc, zc, r, th in zip(bed.x, bed.z, bed.radius, bed.theta, strict=True):
-            off = grain_particles(float(r), parts.dx)
-            c, s = math.cos(th), math.sin(th)
-            xs.append(xc + c * off[:, 0] - s * off[:, 1])
-            zs.append(zc + s * off[:, 0] + c * off[:, 1])
-            ms.append(np.full(off.shape[0], rho * math.pi * r * r / off.shape[0]))
-            # a label no other grain of any layer has (-1: conduction per particle)
-            gs.append(np.full(off.shape[0], self._n_grains if by_grain else -1))
-            self._n_grains += 1
+        x, z, grain = bed_particles(bed, parts.dx)
+        # each grain's mass rho pi r^2, shared by its particles
+        per_grain = rho * np.pi * bed.radius * bed.radius / np.bincount(grain, minlength=bed.n)
+        mass = per_grain[grain]
+        # labels no other grain of any layer has (-1: conduction per particle)
+        label = (grain + self._n_grains if cfg.powder.contact_model == "grain"
+                 else np.full(grain.size, -1))
+        self._n_grains += bed.n
         h_powder = float(enthalpy(p.ambient_temperature, self.mat))
-        if xs:
-            mass = np.concatenate(ms)
-            parts.add_points(np.concatenate(xs), np.concatenate(zs), POWDER, self.layer,
-                             h_powder, mass, rho, np.concatenate(gs))
-        else:
-            mass = np.zeros(0)
+        if x.size:
+            parts.add_points(x, z, POWDER, self.layer, h_powder, mass, rho, label)
         parts.rebuild()
         return h_powder * float(mass.sum())
 
