@@ -486,10 +486,14 @@ class FluidConfig:
             the gaps of the bed and stops (at dx = 7 um, 125 W, four of eight runs at
             c0 = 100 and 150 m/s were stopped at 10 % within their first four
             layers), so 0.2; a blow-up grows past it.
-        surface_model: normal part of surface tension, ``"pairwise"`` (cohesion
-            and adhesion between particles, :mod:`lpbf_env.sph.cohesion`; the
-            powder bed's) or ``"csf"`` (continuum surface force, which throws
-            molten grains off the bed, docs/thermofluid.md).
+        surface_model: normal part of surface tension, ``"meanfield"`` (an
+            attraction of range 2 dx between all metal particles with its background
+            pressure in the equation of state, :mod:`lpbf_env.sph.mean_field`: it
+            passes the Laplace square and holds a molten grain on a wall),
+            ``"pairwise"`` (a pair force, :mod:`lpbf_env.sph.cohesion`, the earlier
+            model: it holds the grain but locks the Laplace square near its square
+            shape) or ``"csf"`` (continuum surface force, which throws molten grains
+            off the bed); docs/thermofluid.md.
         wall_model: how the solid particles bound the melt, ``"mirror"`` (for
             each liquid particle a wall is its mirror image, so the walls' pressure
             work returns as compression energy) or ``"adami"`` (pressure
@@ -505,16 +509,16 @@ class FluidConfig:
     density_diffusion: float = 0.1
     flow_safety: float = 1.0
     density_tolerance: float = 0.2
-    surface_model: str = "pairwise"
+    surface_model: str = "meanfield"
     wall_model: str = "mirror"
 
     def __post_init__(self) -> None:
         _check_numbers(self)
         if not self.flow_safety <= 1.0:
             raise ValueError(f"flow_safety={self.flow_safety} must be in (0, 1]")
-        if self.surface_model not in ("pairwise", "csf"):
-            raise ValueError(f"surface_model={self.surface_model!r}; choose 'pairwise' or "
-                             "'csf'")
+        if self.surface_model not in ("pairwise", "csf", "meanfield"):
+            raise ValueError(f"surface_model={self.surface_model!r}; choose 'pairwise', "
+                             "'csf' or 'meanfield'")
         if self.wall_model not in ("mirror", "adami"):
             raise ValueError(f"wall_model={self.wall_model!r}; choose 'mirror' or 'adami'")
 

@@ -37,7 +37,10 @@ def _overrides(text: str) -> dict:
     out = {}
     for item in filter(None, text.split(",")):
         key, _, value = item.partition("=")
-        out[key.strip()] = float(value)
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:  # a model name (surface_model=meanfield, wall_model=adami)
+            out[key.strip()] = value.strip()
     return out
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from lpbf_env.sph import fluid_verification as fv
 from lpbf_env.sph.cells import VerletList
-from lpbf_env.sph.flow import PARALLEL_MIN, FlowState, run
+from lpbf_env.sph.flow import E_SURFACE_WORK, PARALLEL_MIN, FlowState, run
 from lpbf_env.sph.fluid import (
     FLUID,
     FluidParams,
@@ -114,14 +114,76 @@ def test_square_patch_relaxes_to_laplace_disc():
     assert res["circularity"] < 0.03
 
 
-@pytest.mark.xfail(strict=True, reason="the pairwise force (the plant's surface model) holds "
-                   "the patch near its square shape and compresses it: measured circularity "
-                   "0.084 after 2 viscous times and 0.088 after 6 (the shape is locked), "
-                   "pressure 41.3 Pa against sigma/R = 1.77 Pa")
+def test_square_patch_relaxes_to_laplace_disc_meanfield():
+    """The mean-field cohesion (:mod:`lpbf_env.sph.mean_field`, the plant's surface model):
+    the square becomes a disc and its mechanical pressure is the Laplace value within
+    the issue's 10 % (measured 6.4 %, 1.658 against 1.772 Pa; outline spread 1.2 %,
+    farthest particle 1.017 R). Its pressure is noisier than the CSF's (spread 0.6 Pa
+    over the inner particles, 0.01 Pa under the CSF)."""
+    res = fv.laplace_square(surface_model="meanfield")
+    print(f"mean-field square: pressure {res['dp']:.3f} Pa vs sigma/R = {res['dp_exact']:.3f} Pa, "
+          f"error {res['error']:.2%}, circularity {res['circularity']:.3f}, "
+          f"farthest {res['corner']:.3f} R")
+    assert res["error"] < 0.10
+    assert res["circularity"] < 0.03
+    assert res["corner"] < 1.04  # the square's corners start at 1.25 R
+
+
+def _jittered_square(n: int = 14, seed: int = 3) -> FlowState:
+    """A free square of liquid (unit sigma and rho0, Oh = 0.25, c0 = 30 capillary speeds)
+    from positions jittered by 0.1 dx, under the mean-field cohesion."""
+    dx = 1.0 / n
+    radius = 1.0 / math.sqrt(math.pi)
+    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    jit = np.random.default_rng(seed).uniform(-0.1, 0.1, (2, n * n)) * dx
+    x = (i.ravel() + 0.5) * dx + jit[0]
+    z = (k.ravel() + 0.5) * dx + jit[1]
+    params = FluidParams(density=1.0, sound_speed=30.0 * math.sqrt(1.0 / radius), eos_gamma=7.0,
+                         viscosity=0.25 * math.sqrt(radius), surface_tension=1.0, dsigma_dT=0.0,
+                         gravity=(0.0, 0.0), carman_kozeny=0.0, surface_model="meanfield")
+    return FlowState(x=x, z=z, mass=np.full(x.size, dx * dx),
+                     phase=np.full(x.size, FLUID, dtype=np.int8), dx=dx, h=1.3 * dx,
+                     params=params)
+
+
+def test_meanfield_cohesion_is_conservative():
+    """The attraction derives from its potential E = -2 a sum_pairs m_i m_j W_H: over a
+    stretch of the relaxation the work the flow books for it (the surface work of the
+    ledger) is minus the change of E, to the integrator's error (measured 1.1e-5 of the
+    work), and the pairs leave the drop's momentum at zero (round-off)."""
+    from lpbf_env.sph.fluid import _GNORM, _MFA, _MFH
+    from lpbf_env.sph.mean_field import cohesion_energy
+
+    st = _jittered_square()
+    fp = st.fp
+    moving = st.fluid
+
+    def energy():
+        return cohesion_energy(st.x, st.z, st.mass, moving, fp[_MFA], fp[_MFH], fp[_GNORM])
+
+    e0 = energy()
+    run(st, 0.2)  # 0.2 s: the corners are still moving in at 0.6 capillary speeds
+    work = st.energy[E_SURFACE_WORK]
+    print(f"cohesion energy change {energy() - e0:.6e} J/m, surface work {work:.6e} J/m")
+    assert work > 0.0
+    assert abs(energy() - e0 + work) < 3e-5 * work
+    momentum = np.hypot(np.sum(st.mass * st.u), np.sum(st.mass * st.w))
+    assert momentum < 1e-12 * np.sum(st.mass * np.hypot(st.u, st.w))
+
+
+def test_meanfield_rejects_a_cohesion_kernel_no_longer_than_h():
+    with pytest.raises(ValueError, match="cohesion_range"):
+        FluidParams(surface_model="meanfield", cohesion_range=1.3).array(1e-6, 1.3e-6)
+
+
+@pytest.mark.xfail(strict=True, reason="the pairwise force holds the patch near its square "
+                   "shape and compresses it: measured outline spread 0.050 after 2 viscous "
+                   "times (0.084 by the spread of all surface particles; 0.088 after 6, the "
+                   "shape is locked), pressure 41.3 Pa against sigma/R = 1.77 Pa")
 def test_square_patch_relaxes_to_laplace_disc_pairwise():
     """The same problem with the pairwise cohesion force (:mod:`lpbf_env.sph.cohesion`),
-    the plant's surface model, and its strength from the virial constant K: it does
-    not yet pass the issue's Laplace test."""
+    the plant's earlier surface model, and its strength from the virial constant K: it
+    does not pass the issue's Laplace test."""
     res = fv.laplace_square(surface_model="pairwise")
     print(f"pairwise square: pressure {res['dp']:.3f} Pa vs sigma/R = {res['dp_exact']:.3f} Pa, "
           f"circularity {res['circularity']:.3f}")
@@ -288,9 +350,11 @@ def test_flow_is_bitwise_deterministic_across_thread_counts():
             numba.set_num_threads(threads)
             res = fv.laplace_square(n=12, t_end=0.3)  # serial path
             lap = fv.laplace_square(n=32, t_end=0.05)  # threaded path
+            lapm = fv.laplace_square(n=32, t_end=0.05, surface_model="meanfield")
             st = _pool(60, 16)  # threaded, with walls, gravity, Marangoni and damping
             run(st, 60 * 0.25 * st.h / st.params.sound_speed)
             out.append((res["dp"], res["circularity"], res["speed"], lap["dp"], lap["speed"],
+                        lapm["dp"], lapm["speed"],
                         st.x.tobytes(), st.u.tobytes(), st.rho.tobytes(), st.H.tobytes(),
                         st.energy.tobytes(), st.rebuilds))
     finally:

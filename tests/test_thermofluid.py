@@ -6,8 +6,9 @@ a source, mass is conserved exactly, the flow runs only while there is liquid,
 the molten powder consolidates (the part's top rises by about a layer per layer)
 and the depth grows with the heat, the same seed gives the same particles bit for
 bit, a checkpoint between layers continues the print exactly, the env passes
-check_env; and the surface-tension model: a molten grain on a wall stays on it
-with the pairwise force (and lifts off with the continuum surface force).
+check_env; and the surface-tension models: a molten grain on a wall stays on it
+with the mean-field cohesion (the plant's) and the pairwise force, and lifts off
+with the continuum surface force.
 """
 
 import copy
@@ -289,6 +290,19 @@ def test_molten_grain_wets_wall_pairwise():
         _, zc, zmin = _grain_on_wall("pairwise", t_end)
         assert 0.0 < zc < 6e-6
         assert zmin > -3.5e-6
+
+
+def test_molten_grain_wets_wall_meanfield():
+    """The mean-field cohesion (the plant's surface model; walls attract like liquid of
+    their mass): the grain wets the wall and stays on it. Measured with mirror walls
+    and c0 = 100 m/s: centre of mass at 4.4 and 4.9 um after 100 and 150 us (from
+    23.5 um), the puddle 166 and 144 um wide (it spreads, then draws back a little),
+    no particle below 0.8 um above the wall's top. The cohesion reaches 4 dx, deeper
+    than the 3-row wall: a 6-row wall gives the same to 0.01 um."""
+    for t_end in (100e-6, 150e-6):
+        _, zc, zmin = _grain_on_wall("meanfield", t_end)
+        assert 0.0 < zc < 6e-6
+        assert zmin > 0.0
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError, reason="the continuum surface force "

@@ -53,8 +53,9 @@ def two_largest_displacements(x, z, x_ref, z_ref):
 
 
 @nb.njit(cache=True)
-def rebuild_if_needed(x, z, x_ref, z_ref, h, skin, indptr, indices, force):
-    """Return (indptr, indices, rebuilt) for the current positions.
+def rebuild_if_needed(x, z, x_ref, z_ref, reach, skin, indptr, indices, force):
+    """Return (indptr, indices, rebuilt) for the current positions: lists of radius
+    ``reach`` + ``skin`` (m), ``reach`` the longest interaction (2h of the kernel).
 
     The lists are rebuilt when ``force`` or when the two largest displacements
     since the reference positions ``x_ref``, ``z_ref`` sum to more than ``skin``
@@ -64,7 +65,7 @@ def rebuild_if_needed(x, z, x_ref, z_ref, h, skin, indptr, indices, force):
     """
     if not force and two_largest_displacements(x, z, x_ref, z_ref) <= skin:
         return indptr, indices, False
-    new_ptr, new_idx = csr_from_positions(x, z, SUPPORT * h + skin)
+    new_ptr, new_idx = csr_from_positions(x, z, reach + skin)
     x_ref[:] = x
     z_ref[:] = z
     return new_ptr, new_idx, True
@@ -90,6 +91,7 @@ class VerletList:
     def update(self, x: np.ndarray, z: np.ndarray, force: bool = False) -> bool:
         """Rebuild if needed for positions ``x``, ``z`` (m); True if rebuilt."""
         self.indptr, self.indices, rebuilt = rebuild_if_needed(
-            x, z, self.x_ref, self.z_ref, self.h, self.skin, self.indptr, self.indices, force)
+            x, z, self.x_ref, self.z_ref, SUPPORT * self.h, self.skin, self.indptr,
+            self.indices, force)
         self.n_builds += int(rebuilt)
         return bool(rebuilt)

@@ -103,7 +103,7 @@ def moving_hot_spot(n: int = 24, dx: float = 7e-6, t_end: float = 6e-5, power: f
     # CSF, a cluster of a few molten particles among mirror walls is driven to about 10 m/s
     # by the surface force (docs/thermofluid.md)
     params = params or FluidParams(density=material.density, dsigma_dT=-0.43e-4,
-                                   surface_model="pairwise",
+                                   surface_model=FluidConfig().surface_model,
                                    sound_speed=FluidConfig().sound_speed)
     t_amb = 293.0
     mat = material_array(material, t_amb)

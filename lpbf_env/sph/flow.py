@@ -44,6 +44,7 @@ from .fluid import (
     _GX,
     _GZ,
     _H,
+    _MFA,
     _MU,
     _NTH,
     _RHO0,
@@ -59,6 +60,7 @@ from .fluid import (
     volumes_and_pressure,
     wall_state_range,
 )
+from .mean_field import mechanical_pressure
 from .stability import StabilityError, binding_limit, flow_dt_limits
 from .surface import colour_range, curvature_range, normals_range
 
@@ -171,8 +173,8 @@ def _correct(lo, hi, dt, E, B, mass, phase, H, fp, R, ledger):
 
 
 @nb.njit(cache=True)
-def _rates_and_update(lo, hi, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, fp, G, F, P,
-                      pair_f, R, ledger):
+def _rates_and_update(lo, hi, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, indices, fp, G,
+                      F, P, pair_f, R, ledger):
     """Second pass over the particles ``lo`` to ``hi`` - 1: curvature (needs the
     neighbours' normals of the first pass), rates R at the state E and, by ``mode``,
     nothing (0), the predictor from B = E into S (1) or the corrector of B in place
@@ -186,9 +188,9 @@ def _rates_and_update(lo, hi, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
     if fp[_CSFN] != 0.0:  # the pairwise surface tension needs no curvature
         curvature_range(lo, hi, x, z, vol, nx, nz, reliable, member, indptr, pair_end, pair_j,
                         pair_f, kappa)
-    rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gcx, gcz, nx, nz, reliable,
-                kappa, gtx, gtz, indptr, pair_end, pair_j, pair_f, fp, drho, au, aw, sx, sz, q,
-                pw)
+    rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gcx, gcz, nx, nz,
+                reliable, kappa, gtx, gtz, indptr, indices, pair_end, pair_j, pair_f, fp, drho,
+                au, aw, sx, sz, q, pw)
     if mode == 1:
         _predict(lo, hi, dt, B, S, mass, phase, fof, fp, R)
     elif mode == 2:
@@ -205,12 +207,12 @@ def _surface_and_walls_threaded(bounds, select, marangoni, S, phase, T, indptr, 
 
 
 @nb.njit(cache=True, parallel=True)
-def _rates_and_update_threaded(bounds, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, fp, G,
-                               F, P, pair_f, R, ledger):
+def _rates_and_update_threaded(bounds, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, indices,
+                               fp, G, F, P, pair_f, R, ledger):
     """:func:`_rates_and_update` over the chunks ``bounds`` in parallel."""
     for t in nb.prange(bounds.shape[0] - 1):
         _rates_and_update(bounds[t], bounds[t + 1], mode, dt, E, B, S, mass, phase, T, fof, H,
-                          indptr, fp, G, F, P, pair_f, R, ledger)
+                          indptr, indices, fp, G, F, P, pair_f, R, ledger)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -256,13 +258,13 @@ def _evaluate_into(threaded, bounds_a, bounds_b, select, mode, dt, marangoni, E,
         _surface_and_walls_threaded(bounds_a, select, marangoni, E, phase, T, indptr, indices,
                                     fp, G, F, P, pair_f)
         _rates_and_update_threaded(bounds_b, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
-                                   fp, G, F, P, pair_f, R, ledger)
+                                   indices, fp, G, F, P, pair_f, R, ledger)
     else:
         n = phase.shape[0]
         _surface_and_walls(0, n, select, marangoni, E, phase, T, indptr, indices, fp, G, F, P,
                            pair_f)
-        _rates_and_update(0, n, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, fp, G, F, P,
-                          pair_f, R, ledger)
+        _rates_and_update(0, n, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, indices, fp,
+                          G, F, P, pair_f, R, ledger)
 
 
 @nb.njit(cache=True)
@@ -307,7 +309,7 @@ def _check(x, z, u, w, rho, phase, rho0, v_cap, rho_tol, bounds):
 
 @nb.njit(cache=True)
 def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_ref, z_ref,
-            indptr, indices, v_cap, rho_tol, bounds, energy):
+            indptr, indices, v_cap, rho_tol, bounds, energy, reach):
     """Advance the fluid particles ``n_steps`` predictor-corrector steps of ``dt`` (s).
 
     Returns (status, particle, steps done, indptr, indices, rebuilds, a_max m/s^2,
@@ -324,7 +326,6 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
     on the number of threads.
     """
     n = x.shape[0]
-    h = fp[_H]
     marangoni = fp[_DSIG] != 0.0
     vol = np.zeros(n)
     p = np.zeros(n)
@@ -366,7 +367,7 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
         status, bad = _check(x, z, u, w, rho, phase, fp[_RHO0], v_cap, rho_tol, bounds)
         if status != OK:
             return status, bad, s + 1, indptr, indices, rebuilds, math.sqrt(a_max), 0.0
-        indptr, indices, rebuilt = rebuild_if_needed(x, z, x_ref, z_ref, h, skin, indptr,
+        indptr, indices, rebuilt = rebuild_if_needed(x, z, x_ref, z_ref, reach, skin, indptr,
                                                      indices, False)
         if rebuilt:  # the only allocations inside the loop: the new list and its cache
             rebuilds += 1
@@ -444,8 +445,10 @@ class FlowState:
         self.z_ref = self.z.copy()
         self.indptr = np.zeros(n + 1, dtype=np.int64)
         self.indices = np.zeros(0, dtype=np.int64)
+        # the lists reach the longest interaction (2h, or 2H of the mean-field cohesion)
+        self.reach = self.params.list_radius(self.h, self.dx)
         self.indptr, self.indices, _ = rebuild_if_needed(
-            self.x, self.z, self.x_ref, self.z_ref, self.h, self.skin, self.indptr,
+            self.x, self.z, self.x_ref, self.z_ref, self.reach, self.skin, self.indptr,
             self.indices, True)
         self.energy = np.zeros(4)
         self.time = 0.0
@@ -466,8 +469,9 @@ class FlowState:
                                  self.fp)
 
     def fields(self) -> dict:
-        """Pressure (Pa), kernel sum c (-), normals, reliability and curvature (1/m) of the
-        current state (one evaluation of the equations; walls get Adami's values)."""
+        """Pressure (Pa; ``p_mech`` less the mean-field attraction), kernel sum c (-),
+        normals, reliability and curvature (1/m) of the current state (one evaluation of
+        the equations; walls get Adami's values)."""
         n = self.x.size
         out = {k: np.zeros(n) for k in ("vol", "p", "ug", "wg", "c", "gcx", "gcz", "nx", "nz",
                                         "kappa", "gtx", "gtz", "drho", "au", "aw", "sx", "sz",
@@ -482,6 +486,8 @@ class FlowState:
                  out["sx"], out["sz"], out["q"], out["pw"])
         out["reliable"] = reliable.astype(bool)
         out["rho"] = rho
+        # the pressure of the Laplace law: less the mean-field attraction (.mean_field)
+        out["p_mech"] = mechanical_pressure(out["p"], rho, self.fp[_MFA])
         return out
 
     def limits(self) -> dict[str, float]:
@@ -516,7 +522,7 @@ def run(state: FlowState, t_end: float, safety: float = 1.0, chunk: int = 20,
         status, bad, done, state.indptr, state.indices, rb, a_max, v_max = advance(
             state.x, state.z, state.u, state.w, state.rho, state.H, state.mass, state.phase,
             state.T, state.fof, fp, step, n, state.skin, state.x_ref, state.z_ref, state.indptr,
-            state.indices, v_cap, rho_tol, bounds, state.energy)
+            state.indices, v_cap, rho_tol, bounds, state.energy, state.reach)
         state.rebuilds += rb
         state.steps += done
         state.time += done * step

@@ -93,6 +93,7 @@ from functools import lru_cache
 import numba as nb
 import numpy as np
 
+from . import mean_field
 from .cohesion import pair_strength
 from .kernels import SUPPORT, wendland_dwdr
 from .particles import lattice_laplacian_constant
@@ -109,11 +110,12 @@ WALL, FLUID = 0, 1
 
 # layout of the parameter array the kernels read
 (_RHO0, _C0, _GAMMA, _MU, _SIG0, _DSIG, _TSIG, _GX, _GZ, _DELTA, _CK, _CKEPS, _NTH, _SNORM,
- _GNORM, _LNORM, _H, _CSFN, _PAIR, _MIRROR) = range(20)
-N_PARAMS = 20
-SURFACE_MODELS = ("csf", "pairwise")
-"""Normal part of surface tension: CSF (-sigma kappa n delta) or the pairwise force of
-:mod:`.cohesion`; the Marangoni term is the CSF tangential term in both."""
+ _GNORM, _LNORM, _H, _CSFN, _PAIR, _MIRROR, _MFA, _MFH, _PB) = range(23)
+N_PARAMS = 23
+SURFACE_MODELS = ("csf", "pairwise", "meanfield")
+"""Normal part of surface tension: CSF (-sigma kappa n delta), the pairwise force of
+:mod:`.cohesion` or the mean-field cohesion of :mod:`.mean_field`; the Marangoni term
+is the CSF tangential term in all three."""
 WALL_MODELS = ("mirror", "adami")
 """Pressure and continuity partner of a wall for a fluid particle i: i's mirror image
 (energy-consistent) or the pressure extrapolated from the fluid (Adami et al. 2012,
@@ -161,9 +163,13 @@ class FluidParams:
         carman_eps: eps of the damping (-), avoids division by zero at f = 0.
         normal_threshold: |grad c| h above which a surface normal is reliable.
         surface_model: ``"csf"`` (-sigma(T) kappa n delta, verified on free
-            surfaces) or ``"pairwise"`` (:mod:`.cohesion`: cohesion between liquid
-            particles and adhesion to the solid, momentum-conserving; the powder
-            bed's model, where CSF throws molten grains off the bed).
+            surfaces), ``"pairwise"`` (:mod:`.cohesion`: cohesion between liquid
+            particles and adhesion to the solid, momentum-conserving; where CSF throws
+            molten grains off the bed) or ``"meanfield"`` (:mod:`.mean_field`: an
+            attraction of range ``cohesion_range`` dx between all metal particles with
+            its background pressure in the equation of state).
+        cohesion_range: H / dx of the mean-field cohesion kernel (``"meanfield"``
+            only); 2 (:data:`.mean_field.DEFAULT_RANGE`).
         wall_model: ``"mirror"`` (energy-consistent walls, the default) or
             ``"adami"`` (extrapolated wall pressure); module docstring.
     """
@@ -182,6 +188,7 @@ class FluidParams:
     normal_threshold: float = NORMAL_THRESHOLD
     surface_model: str = "csf"
     wall_model: str = "mirror"
+    cohesion_range: float = mean_field.DEFAULT_RANGE
 
     def array(self, dx: float, h: float) -> np.ndarray:
         """Pack into the float64 array the kernels read (needs dx and h, m, for the
@@ -211,12 +218,28 @@ class FluidParams:
             raise ValueError(f"surface_model={self.surface_model!r}; choose one of "
                              f"{SURFACE_MODELS}")
         pairwise = self.surface_model == "pairwise"
-        fp[_CSFN] = 0.0 if pairwise else 1.0
+        fp[_CSFN] = 1.0 if self.surface_model == "csf" else 0.0
         fp[_PAIR] = pair_strength(self.surface_tension, h / dx) if pairwise else 0.0
+        if self.surface_model == "meanfield":
+            if self.cohesion_range * dx <= h:
+                raise ValueError(f"cohesion_range={self.cohesion_range} dx must exceed h = "
+                                 f"{h / dx:.3g} dx (with H = h the attraction and the "
+                                 "background pressure cancel)")
+            length = self.cohesion_range * dx
+            fp[_MFH] = length
+            fp[_MFA] = mean_field.strength(self.surface_tension, self.density, length)
+            fp[_PB] = mean_field.background_pressure(self.surface_tension, length)
         if self.wall_model not in WALL_MODELS:
             raise ValueError(f"wall_model={self.wall_model!r}; choose one of {WALL_MODELS}")
         fp[_MIRROR] = 1.0 if self.wall_model == "mirror" else 0.0
         return fp
+
+    def list_radius(self, h: float, dx: float) -> float:
+        """Reach (m) of the pair interactions: the kernel support 2h, or 2H of the
+        mean-field cohesion when longer (the Verlet lists and the flow set's halo)."""
+        if self.surface_model == "meanfield":
+            return max(SUPPORT * h, SUPPORT * self.cohesion_range * dx)
+        return SUPPORT * h
 
     def sigma(self, T: float) -> float:
         """Surface tension (N/m) at temperature ``T`` (K)."""
@@ -246,23 +269,24 @@ def lattice_gradient_constant(dx: float, h: float) -> float:
 
 @nb.njit(cache=True, inline="always")
 def pressure_of(rho, fp):
-    """Equation of state p(rho), Pa."""
+    """Equation of state p(rho), Pa, plus the background pressure p_b of the mean-field
+    cohesion (:mod:`.mean_field`; 0 for the other surface models)."""
     g = fp[_GAMMA]
     b = fp[_RHO0] * fp[_C0] * fp[_C0] / g
     if g == 1.0:
-        return b * (rho / fp[_RHO0] - 1.0)
+        return b * (rho / fp[_RHO0] - 1.0) + fp[_PB]
     gi = int(g)
     if gi == g:  # integer exponents (the usual 7) by repeated squaring, not pow
-        return b * ((rho / fp[_RHO0]) ** gi - 1.0)
-    return b * ((rho / fp[_RHO0]) ** g - 1.0)
+        return b * ((rho / fp[_RHO0]) ** gi - 1.0) + fp[_PB]
+    return b * ((rho / fp[_RHO0]) ** g - 1.0) + fp[_PB]
 
 
 @nb.njit(cache=True, inline="always")
 def density_of(p, fp):
-    """Inverse equation of state rho(p), kg/m^3 (p above -B)."""
+    """Inverse equation of state rho(p), kg/m^3 (p above p_b - B)."""
     g = fp[_GAMMA]
     b = fp[_RHO0] * fp[_C0] * fp[_C0] / g
-    arg = max(p / b + 1.0, 1e-6)
+    arg = max((p - fp[_PB]) / b + 1.0, 1e-6)
     if g == 1.0:
         return fp[_RHO0] * arg
     return fp[_RHO0] * arg ** (1.0 / g)
@@ -270,14 +294,16 @@ def density_of(p, fp):
 
 @nb.njit(cache=True)
 def elastic_energy(rho, fp):
-    """Specific compression energy e(rho) = int_rho0^rho p / rho'^2 d rho' (J/kg)."""
+    """Specific compression energy e(rho) = int_rho0^rho p / rho'^2 d rho' (J/kg), with
+    the background pressure's p_b (1 / rho0 - 1 / rho)."""
     g = fp[_GAMMA]
     r0 = fp[_RHO0]
     b = r0 * fp[_C0] * fp[_C0] / g
+    e_b = fp[_PB] * (1.0 / r0 - 1.0 / rho) if fp[_PB] != 0.0 else 0.0
     if g == 1.0:
-        return b / r0 * (math.log(rho / r0) + r0 / rho - 1.0)
+        return b / r0 * (math.log(rho / r0) + r0 / rho - 1.0) + e_b
     return b * ((rho ** (g - 1.0) - r0 ** (g - 1.0)) / ((g - 1.0) * r0 ** g)
-                + 1.0 / rho - 1.0 / r0)
+                + 1.0 / rho - 1.0 / r0) + e_b
 
 
 @nb.njit(cache=True)
@@ -363,13 +389,15 @@ def dynamic_density_range(lo, hi, x, z, rho, phase, fp, rd):
 
 
 @nb.njit(cache=True)
-def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gx_c, gz_c, nx, nz,
-                reliable, kappa, gtx, gtz, indptr, pair_end, pair_j, pair_f, fp, drho, au, aw,
-                ast_x, ast_z, q, wall_power):
+def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_c, gz_c, nx, nz,
+                reliable, kappa, gtx, gtz, indptr, indices, pair_end, pair_j, pair_f, fp, drho,
+                au, aw, ast_x, ast_z, q, wall_power):
     """:func:`rates` of the particles ``lo`` to ``hi`` - 1 over their pair cache
     (:func:`.surface.colour_range`: the neighbours within 2h and F = (dW/dr) / r, so
     that grad_i W_ij = F r_ij), with the dynamic densities ``rd`` of
     :func:`dynamic_density_range`; a gather: each particle writes only its own entries.
+    The mean-field cohesion (:mod:`.mean_field`), whose kernel reaches 2H, reads the
+    Verlet list ``indptr``, ``indices`` itself.
 
     The pair sums carry only what varies with j; the factors common to a particle
     (1 / C_g, 1 / rho_i, the viscosity, the diffusion coefficient) are applied once
@@ -386,6 +414,9 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gx_c, gz_
     pair_s = fp[_PAIR]  # strength of the pairwise surface tension (.cohesion), N/m
     mirror = fp[_MIRROR] != 0.0
     kc = 1.5 * math.pi / (SUPPORT * h)
+    mfa2 = 2.0 * fp[_MFA]  # 2a of the mean-field cohesion, m^5 / (kg s^2)
+    mfh = fp[_MFH]
+    mf_cut2 = (SUPPORT * mfh) ** 2
     for i in range(lo, hi):
         if phase[i] != FLUID:
             drho[i] = 0.0
@@ -485,6 +516,25 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gx_c, gz_
             fc = pair_s * inv_ri / vol[i]  # s / m_i
             sx += fc * chx
             sz += fc * chz
+        if mfa2 != 0.0:
+            # 2a sum_j m_j grad_i W_H(r_ij), walls included (adhesion equal to cohesion)
+            cx = 0.0
+            cz = 0.0
+            for m in range(indptr[i], indptr[i + 1]):
+                j = indices[m]
+                ex = xi - x[j]
+                ez = zi - z[j]
+                r2 = ex * ex + ez * ez
+                if 0.0 < r2 < mf_cut2:
+                    rr = math.sqrt(r2)
+                    f = mass[j] * wendland_dwdr(rr, mfh) / rr
+                    cx += f * ex
+                    cz += f * ez
+            # x 1/C_g like the pressure gradient: the tension is the small difference of this
+            # pull and the background pressure's push, so both take the same normalisation
+            # (with the pressure's alone, the Laplace square's pressure comes out 77 % low)
+            sx += mfa2 * gn * cx
+            sz += mfa2 * gn * cz
         ast_x[i] = sx
         ast_z[i] = sz
         au[i] = ax + vwx + sx + gx
@@ -502,16 +552,16 @@ def rates(x, z, u, w, rho, p, vol, mass, phase, ug, wg, T, gx_c, gz_c, nx, nz, r
     damping, its surface-force part (ast_x, ast_z) (m/s^2), heating q (W/kg), and the
     power the wall pressures exchange with the particle (W/kg, see :func:`wall_power`).
     ``gx_c, gz_c`` is grad c, ``nx, nz, reliable, kappa`` the surface geometry
-    and ``gtx, gtz`` grad T of :mod:`.surface`. (``mass`` is unused: the kernels use
-    V_j rho_j, which for walls is not m_j.)
+    and ``gtx, gtz`` grad T of :mod:`.surface`. (``mass`` enters only the mean-field
+    cohesion; the other kernels use V_j rho_j, which for walls is not m_j.)
     """
     n = x.shape[0]
     pair_end, pair_j, pair_f = pair_cache(x, z, vol, indptr, indices, fp[_H])
     rd = np.zeros(n)
     dynamic_density_range(0, n, x, z, rho, phase, fp, rd)
-    rates_range(0, n, x, z, u, w, rho, rd, p, vol, phase, ug, wg, T, gx_c, gz_c, nx, nz,
-                reliable, kappa, gtx, gtz, indptr, pair_end, pair_j, pair_f, fp, drho, au, aw,
-                ast_x, ast_z, q, wall_power)
+    rates_range(0, n, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_c, gz_c, nx, nz,
+                reliable, kappa, gtx, gtz, indptr, indices, pair_end, pair_j, pair_f, fp, drho,
+                au, aw, ast_x, ast_z, q, wall_power)
 
 
 @nb.njit(cache=True, inline="always")

@@ -105,10 +105,15 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     The patch conserves its area, so it ends a disc of R = side / sqrt(pi); the
     pressure jump is sigma / R (2D Laplace). Viscosity from the Ohnesorge number
     mu = Oh sqrt(rho0 sigma R); c0 = 30 x sqrt(sigma / (rho0 R)) (the corners of the
-    square start at several times the capillary speed). Measured: mean pressure of the particles
-    within R / 2 of the centre of mass; circularity as the relative spread of the
-    surface particles' distance from the centre. ``surface_model``: the normal part
-    of surface tension (:data:`.fluid.SURFACE_MODELS`).
+    square start at several times the capillary speed). Measured: mean mechanical
+    pressure (``p_mech`` of :meth:`.flow.FlowState.fields`) of the particles within
+    R / 2 of the centre of mass; circularity as the relative spread of the outline,
+    the distance from the centre of the outermost particle in each of 24 sectors (a
+    sector spans about 3 dx of the outline), and, as ``surface_spread``, the relative
+    spread of the distances of all particles with kernel sum c < 0.9 (which mixes
+    the outline with the next row where the surface layer is rarefied, as under the
+    mean-field cohesion). ``surface_model``: the normal part of surface tension
+    (:data:`.fluid.SURFACE_MODELS`).
     """
     dx = side / n
     h = h_factor * dx
@@ -130,12 +135,16 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     f = st.fields()
     xc, zc = st.x.mean(), st.z.mean()
     r = np.hypot(st.x - xc, st.z - zc)
-    p_in = float(f["p"][r < 0.5 * radius].mean())
+    p_in = float(f["p_mech"][r < 0.5 * radius].mean())
     surf = f["c"] < 0.9
     r_s = r[surf]
+    sector = ((np.arctan2(st.z - zc, st.x - xc) + np.pi) / (2.0 * np.pi) * 24).astype(int) % 24
+    outline = np.array([r[sector == k].max() for k in range(24) if np.any(sector == k)])
     return {"dx": dx, "n": x.size, "steps": st.steps, "radius": radius, "dp": p_in,
             "dp_exact": dp_exact, "error": abs(p_in - dp_exact) / dp_exact,
-            "circularity": float(r_s.std() / r_s.mean()),
+            "circularity": float(outline.std() / outline.mean()),
+            "surface_spread": float(r_s.std() / r_s.mean()),
+            "corner": float(r.max() / radius),
             "speed": float(np.hypot(st.u, st.w).max()),
             "steps_by_limit": dict(st.steps_by_limit)}
 

@@ -72,7 +72,6 @@ from .flow import (
     run,
 )
 from .fluid import FLUID, WALL, FluidParams, elastic_energy
-from .kernels import SUPPORT
 from .neighbors import update_rows
 from .particles import ParticleSet, lattice_laplacian_constant
 from .plant import ThermalPlant
@@ -412,7 +411,7 @@ class ThermoFluidPlant(ThermalPlant):
         h = parts.h
         skin = DEFAULT_SKIN * h
         v_prev = float(np.sqrt(np.max(parts.u[liquid] ** 2 + parts.w[liquid] ** 2)))
-        reach = SUPPORT * h + skin + 2.0 * v_prev * dt
+        reach = self.params.list_radius(h, parts.dx) + skin + 2.0 * v_prev * dt
         xl, zl = parts.x[liquid], parts.z[liquid]
         box = ((parts.x > xl.min() - reach) & (parts.x < xl.max() + reach)
                & (parts.z > zl.min() - reach) & (parts.z < zl.max() + reach))
