@@ -206,6 +206,44 @@ def test_thermocapillary_film_surface_speed_and_direction(sign):
     assert abs(res["net_flux"]) < 0.05
 
 
+def _meanfield_film(sign: float) -> dict:
+    # sigma0 = 2e-3 N/m: the film's c0 of 1 m/s is too soft for the background pressure of
+    # the default 0.02 N/m (test below); the flat film's flow does not depend on sigma0
+    return fv.thermocapillary_film(sign=sign, t_end_visc=6.0, surface_model="meanfield",
+                                   sigma0=2e-3)
+
+
+@pytest.mark.parametrize("sign", [-1.0, 1.0])
+def test_thermocapillary_film_meanfield_surface_speed(sign):
+    """The plant's combination: the normal part of surface tension from the mean-field
+    cohesion, the Marangoni stress from the CSF tangential term. The surface speed of
+    the fitted no-slip quadratic is tau d / (4 mu) within 0.4 % (the issue's 15 %),
+    the net flux 2.3 % of u_s d, and the direction flips with dsigma/dT."""
+    res = _meanfield_film(sign)
+    print(f"mean-field film {sign:+.0f}: fitted surface speed {res['surface_error']:.1%} off, "
+          f"top row {res['error']:.1%} off, net flux {res['net_flux']:+.3f}, profile error "
+          f"{res['profile_error']:.1%}")
+    assert np.sign(res["u_surface"]) == np.sign(res["tau"]) == sign
+    assert res["surface_error"] < 0.02
+    assert abs(res["net_flux"]) < 0.05
+
+
+@pytest.mark.xfail(strict=True, reason="under the mean-field cohesion the top row of the film "
+                   "runs 31 % faster than the analytic profile at its height and the return "
+                   "flow below is flattened (profile error 30 % of u_s; the CSF: 0.1 % and 7.4 %)")
+def test_thermocapillary_film_meanfield_profile():
+    res = _meanfield_film(-1.0)
+    assert res["error"] < 0.15
+    assert res["profile_error"] < 0.15
+
+
+def test_meanfield_rejects_a_background_pressure_the_liquid_cannot_bear():
+    """The mean-field liquid is stable while c0^2 - 2 p_b / rho0 > 0; the film's c0 of
+    1 m/s with sigma0 = 0.02 N/m has p_b = 3.3 rho0 c0^2."""
+    with pytest.raises(ValueError, match="background pressure"):
+        fv.thermocapillary_film(t_end_visc=0.1, surface_model="meanfield")
+
+
 def test_mass_conserved_exactly_and_energy_ledger_closes():
     res = fv.dam_break_energy(t_end=0.3)
     print(f"dam break: released {res['released']:.1f} J/m, kinetic {res['kinetic']:.1f}, heat "
@@ -394,8 +432,9 @@ def test_rate_coupling_conserves_energy_on_a_moving_hot_spot():
           f"liquid particles, peak {res['t_peak']:.0f} K, {res['v_peak']:.2f} m/s; thermal "
           f"balance residual {res['relative_residual']:.1e} of the input")
     assert res["n_liquid_max"] > 5 and res["v_peak"] > 0.1  # it melted and flowed
-    # ... and the walls did not pump the small pool: 0.48 m/s measured with mirror walls
-    # (0.41 m/s at c0 = 150 m/s, where Adami's walls gave 13.3 m/s; docs/thermofluid.md)
+    # ... and the walls did not pump the small pool: 0.35 m/s measured with mirror walls and
+    # the mean-field cohesion (0.48 m/s under the pair force; at c0 = 150 m/s with the pair
+    # force 0.41 m/s, where Adami's walls gave 13.3 m/s; docs/thermofluid.md)
     assert res["v_peak"] < 1.0
     assert res["flow_heat"] > 0
     assert res["relative_residual"] < 1e-12

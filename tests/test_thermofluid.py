@@ -19,9 +19,8 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from lpbf_env.config import FluidConfig, make_config
-from lpbf_env.sph.dem import grain_particles
-from lpbf_env.sph.flow import FlowState, run
-from lpbf_env.sph.fluid import FLUID, WALL, FluidParams
+from lpbf_env.sph.fluid import FLUID
+from lpbf_env.sph.fluid_verification import grain_on_wall
 from lpbf_env.sph.stability import StabilityError
 from lpbf_env.sph.thermal import laser_deposit
 from lpbf_env.sph.thermofluid import MovingParticleSet, ThermoFluidPlant
@@ -252,30 +251,12 @@ def test_check_env_and_render():
 
 
 def _grain_on_wall(model: str, t_end: float = 30e-6) -> tuple[float, float, float]:
-    """A molten 40 um grain resting on a flat solid wall (dx = 7 um, no gravity, no
-    Marangoni), run for ``t_end`` (s): (speed of its centre of mass m/s, height of
-    the centre of mass m, its lowest particle m)."""
-    dx, r = 7e-6, 20e-6
-    off = grain_particles(r, dx)
-    i, k = np.meshgrid(np.arange(-WALL_HALF, WALL_HALF + 1), np.arange(-3, 0), indexing="ij")
-    x = np.concatenate([off[:, 0], i.ravel() * dx])
-    z = np.concatenate([off[:, 1] + r + 0.5 * dx, (k.ravel() + 0.5) * dx])
-    n_d = off.shape[0]
-    mass = np.concatenate([np.full(n_d, 7900.0 * np.pi * r * r / n_d),
-                           np.full(i.size, 7900.0 * dx * dx)])
-    phase = np.concatenate([np.full(n_d, FLUID), np.full(i.size, WALL)]).astype(np.int8)
-    c0 = 60.0 if model == "csf" else FluidConfig().sound_speed  # the plant's
-    st = FlowState(x=x, z=z, mass=mass, phase=phase, dx=dx, h=1.3 * dx,
-                   params=FluidParams(sound_speed=c0, dsigma_dT=0.0, gravity=(0.0, 0.0),
-                                      surface_model=model),
-                   T=np.full(x.size, 1800.0), fof=np.ones(x.size),
-                   bounds=(-1e-3, 1e-3, -1e-3, 1e-3))
-    run(st, t_end)
-    fl = st.fluid
-    u = np.average(st.u[fl], weights=st.mass[fl])
-    w = np.average(st.w[fl], weights=st.mass[fl])
-    return float(np.hypot(u, w)), float(np.average(st.z[fl], weights=st.mass[fl])), \
-        float(st.z[fl].min())
+    """:func:`lpbf_env.sph.fluid_verification.grain_on_wall` (the CSF at c0 = 60 m/s, the
+    others at the plant's): (speed of the centre of mass m/s, its height m, the lowest
+    particle m)."""
+    c0 = 60.0 if model == "csf" else FluidConfig().sound_speed
+    res = grain_on_wall(model, t_end, sound_speed=c0, wall_half=WALL_HALF)
+    return res["speed"], res["z_centre"], res["z_min"]
 
 
 def test_molten_grain_wets_wall_pairwise():

@@ -229,6 +229,14 @@ class FluidParams:
             fp[_MFH] = length
             fp[_MFA] = mean_field.strength(self.surface_tension, self.density, length)
             fp[_PB] = mean_field.background_pressure(self.surface_tension, length)
+            # the liquid is mechanically stable while d(p - a rho^2)/d rho = c0^2 - 2 p_b / rho0
+            # > 0; a quarter of rho0 c0^2 keeps its sound speed above 0.7 c0
+            if fp[_PB] > 0.25 * self.density * self.sound_speed ** 2:
+                raise ValueError(
+                    f"the mean-field cohesion's background pressure {fp[_PB]:.3g} Pa exceeds "
+                    f"rho0 c0^2 / 4 = {0.25 * self.density * self.sound_speed ** 2:.3g} Pa "
+                    "(the liquid would lose its stiffness); raise sound_speed or "
+                    "cohesion_range, or lower surface_tension")
         if self.wall_model not in WALL_MODELS:
             raise ValueError(f"wall_model={self.wall_model!r}; choose one of {WALL_MODELS}")
         fp[_MIRROR] = 1.0 if self.wall_model == "mirror" else 0.0

@@ -99,7 +99,8 @@ def hydrostatic_column(n_x: int = 15, n_z: int = 30, height: float = 1.0, g: flo
 
 def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: float = 1.0,
                    ohnesorge: float = 0.25, t_end: float | None = None,
-                   h_factor: float = 1.3, surface_model: str = "csf") -> dict:
+                   h_factor: float = 1.3, surface_model: str = "csf", jitter: float = 0.0,
+                   seed: int = 0) -> dict:
     """A square patch (side ``side`` m on n x n particles) relaxing under surface tension.
 
     The patch conserves its area, so it ends a disc of R = side / sqrt(pi); the
@@ -113,7 +114,8 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     spread of the distances of all particles with kernel sum c < 0.9 (which mixes
     the outline with the next row where the surface layer is rarefied, as under the
     mean-field cohesion). ``surface_model``: the normal part of surface tension
-    (:data:`.fluid.SURFACE_MODELS`).
+    (:data:`.fluid.SURFACE_MODELS`); ``jitter``: start positions displaced by up to
+    +-``jitter`` dx in each direction (uniform, from ``seed``), a disordered start.
     """
     dx = side / n
     h = h_factor * dx
@@ -128,6 +130,9 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     x = (i.ravel() + 0.5) * dx
     z = (k.ravel() + 0.5) * dx
+    if jitter:
+        shift = np.random.default_rng(seed).uniform(-jitter, jitter, (2, x.size)) * dx
+        x, z = x + shift[0], z + shift[1]
     st = FlowState(x=x, z=z, mass=np.full(x.size, rho0 * dx * dx),
                    phase=np.full(x.size, FLUID, dtype=np.int8), dx=dx, h=h, params=params)
     t_visc = rho0 * radius ** 2 / mu
@@ -141,12 +146,50 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     sector = ((np.arctan2(st.z - zc, st.x - xc) + np.pi) / (2.0 * np.pi) * 24).astype(int) % 24
     outline = np.array([r[sector == k].max() for k in range(24) if np.any(sector == k)])
     return {"dx": dx, "n": x.size, "steps": st.steps, "radius": radius, "dp": p_in,
+            "x": st.x.copy(), "z": st.z.copy(), "p_mech": f["p_mech"].copy(),
             "dp_exact": dp_exact, "error": abs(p_in - dp_exact) / dp_exact,
             "circularity": float(outline.std() / outline.mean()),
             "surface_spread": float(r_s.std() / r_s.mean()),
             "corner": float(r.max() / radius),
             "speed": float(np.hypot(st.u, st.w).max()),
             "steps_by_limit": dict(st.steps_by_limit)}
+
+
+def grain_on_wall(surface_model: str, t_end: float = 30e-6, sound_speed: float = 100.0,
+                  wall_half: int = 25, wall_rows: int = 3) -> dict:
+    """A molten 40 um grain of 304L resting on a flat solid wall (dx = 7 um, 1800 K, no
+    gravity, no Marangoni), run for ``t_end`` (s) under ``surface_model``: the
+    powder bed's smallest problem (a grain that melts on the part). The wall spans
+    +-``wall_half`` dx (350 um, wider than the puddle) and ``wall_rows`` rows; c0 =
+    ``sound_speed`` (m/s, the plant's 100). Returns the speed (m/s) and height (m) of the
+    grain's centre of mass (it starts at 23.5 um), its lowest particle (m), the
+    puddle's width (m) and the final positions (m)."""
+    from .dem import grain_particles
+
+    dx, r = 7e-6, 20e-6
+    off = grain_particles(r, dx)
+    i, k = np.meshgrid(np.arange(-wall_half, wall_half + 1), np.arange(-wall_rows, 0),
+                       indexing="ij")
+    x = np.concatenate([off[:, 0], i.ravel() * dx])
+    z = np.concatenate([off[:, 1] + r + 0.5 * dx, (k.ravel() + 0.5) * dx])
+    n_d = off.shape[0]
+    rho0 = 7900.0
+    mass = np.concatenate([np.full(n_d, rho0 * np.pi * r * r / n_d),
+                           np.full(i.size, rho0 * dx * dx)])
+    phase = np.concatenate([np.full(n_d, FLUID), np.full(i.size, WALL)]).astype(np.int8)
+    st = FlowState(x=x, z=z, mass=mass, phase=phase, dx=dx, h=1.3 * dx,
+                   params=FluidParams(density=rho0, sound_speed=sound_speed, dsigma_dT=0.0,
+                                      gravity=(0.0, 0.0), surface_model=surface_model),
+                   T=np.full(x.size, 1800.0), fof=np.ones(x.size),
+                   bounds=(-1e-3, 1e-3, -1e-3, 1e-3))
+    run(st, t_end)
+    fl = st.fluid
+    u = np.average(st.u[fl], weights=st.mass[fl])
+    w = np.average(st.w[fl], weights=st.mass[fl])
+    return {"speed": float(np.hypot(u, w)),
+            "z_centre": float(np.average(st.z[fl], weights=st.mass[fl])),
+            "z_min": float(st.z[fl].min()), "width": float(np.ptp(st.x[fl])),
+            "steps": st.steps, "x": st.x.copy(), "z": st.z.copy(), "fluid": fl.copy()}
 
 
 def film_temperature(x: np.ndarray, length: float, depth: float, gradient: float) -> np.ndarray:
@@ -166,7 +209,7 @@ def film_temperature(x: np.ndarray, length: float, depth: float, gradient: float
 def thermocapillary_film(n_x: int = 40, n_z: int = 10, depth: float = 1e-3, sign: float = -1.0,
                          gradient: float = 1e3, rho0: float = 1000.0, sound_speed: float = 1.0,
                          tilt: float = 0.1, sigma0: float = 0.02, t_end_visc: float = 10.0,
-                         h_factor: float = 1.3) -> dict:
+                         h_factor: float = 1.3, surface_model: str = "csf") -> dict:
     """Film of ``depth`` d (m, ``n_z`` rows) on a no-slip wall in a closed box of length
     L = n_x dx, side walls as high as the film; imposed T(x) of
     :func:`film_temperature` (re-imposed at the particles' positions every tenth of a
@@ -187,6 +230,8 @@ def thermocapillary_film(n_x: int = 40, n_z: int = 10, depth: float = 1e-3, sign
     (``error``) and against the surface value tau d / (4 mu) (``error_vs_surface``);
     the surface speed of the no-slip quadratic fitted through the window, against
     tau d / (4 mu) (``surface_error``); the mean profile by row and its net flux.
+    ``surface_model`` sets the normal part of surface tension (the Marangoni stress is
+    the CSF's tangential term under every model).
     """
     dx = depth / n_z
     h = h_factor * dx
@@ -200,7 +245,8 @@ def thermocapillary_film(n_x: int = 40, n_z: int = 10, depth: float = 1e-3, sign
     u_s = tau * depth / (4.0 * mu)
     params = FluidParams(density=rho0, sound_speed=c0, eos_gamma=7.0, viscosity=mu,
                          surface_tension=sigma0, dsigma_dT=dsigma_dT,
-                         surface_tension_temperature=0.0, gravity=(0.0, -g), carman_kozeny=0.0)
+                         surface_tension_temperature=0.0, gravity=(0.0, -g), carman_kozeny=0.0,
+                         surface_model=surface_model)
     x, z, phase = box(n_x, n_z, dx, wall_height=n_z)
     T = film_temperature(x, length, depth, gradient)
     # the fluid columns are stretched to the steady depth (particle mass rho0 dx d(x) / n_z)
