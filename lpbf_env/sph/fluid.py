@@ -49,6 +49,12 @@ Zemach 1992, J. Comput. Phys. 100:335; normals, curvature and delta from
 :mod:`.surface`), on fluid particles with reliable normals:
     a_i^s = [-sigma(T_i) kappa_i n_i + dsigma/dT (grad T_i - n_i (n_i . grad T_i))] delta_i / rho_i
     sigma(T) = sigma0 + dsigma/dT (T - T_sigma)
+normal part of surface tension, by ``FluidParams.surface_model``: the CSF above
+(``"csf"``), the pair force of :mod:`.cohesion` (``"pairwise"``), or the mean-field
+cohesion of :mod:`.mean_field` (``"meanfield"``, the plant's), an attraction to every
+metal neighbour within 2H with its background pressure p_b = a rho0^2 added to the
+equation of state (both the attraction and the pressure gradient divided by C_g):
+    a_i^s = 2 a / C_g sum_j m_j grad_i W_H(r_ij),   a = 3 pi sigma0 / (2 rho0^2 H);
 gravity: a_i^g = g.
 mushy zone (Carman-Kozeny, Voller and Prakash 1987, Int. J. Heat Mass Transfer
 30:1709), applied semi-implicitly by the integrator:
