@@ -129,23 +129,6 @@ def test_square_patch_relaxes_to_laplace_disc_meanfield():
     assert res["corner"] < 1.04  # the square's corners start at 1.25 R
 
 
-def _jittered_square(n: int = 14, seed: int = 3) -> FlowState:
-    """A free square of liquid (unit sigma and rho0, Oh = 0.25, c0 = 30 capillary speeds)
-    from positions jittered by 0.1 dx, under the mean-field cohesion."""
-    dx = 1.0 / n
-    radius = 1.0 / math.sqrt(math.pi)
-    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    jit = np.random.default_rng(seed).uniform(-0.1, 0.1, (2, n * n)) * dx
-    x = (i.ravel() + 0.5) * dx + jit[0]
-    z = (k.ravel() + 0.5) * dx + jit[1]
-    params = FluidParams(density=1.0, sound_speed=30.0 * math.sqrt(1.0 / radius), eos_gamma=7.0,
-                         viscosity=0.25 * math.sqrt(radius), surface_tension=1.0, dsigma_dT=0.0,
-                         gravity=(0.0, 0.0), carman_kozeny=0.0, surface_model="meanfield")
-    return FlowState(x=x, z=z, mass=np.full(x.size, dx * dx),
-                     phase=np.full(x.size, FLUID, dtype=np.int8), dx=dx, h=1.3 * dx,
-                     params=params)
-
-
 def test_meanfield_cohesion_is_conservative():
     """The attraction derives from its potential E = -2 a sum_pairs m_i m_j W_H: over a
     stretch of the relaxation the work the flow books for it (the surface work of the
@@ -154,7 +137,8 @@ def test_meanfield_cohesion_is_conservative():
     from lpbf_env.sph.fluid import _GNORM, _MFA, _MFH
     from lpbf_env.sph.mean_field import cohesion_energy
 
-    st = _jittered_square()
+    # a free 14 x 14 square from positions jittered by 0.1 dx
+    st, _, _ = fv.square_patch(n=14, surface_model="meanfield", jitter=0.1, seed=3)
     fp = st.fp
     moving = st.fluid
 

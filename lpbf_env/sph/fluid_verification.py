@@ -97,6 +97,32 @@ def hydrostatic_column(n_x: int = 15, n_z: int = 30, height: float = 1.0, g: flo
             "speed": speed, "steps_by_limit": dict(st.steps_by_limit)}
 
 
+def square_patch(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: float = 1.0,
+                 ohnesorge: float = 0.25, h_factor: float = 1.3, surface_model: str = "csf",
+                 jitter: float = 0.0, seed: int = 0) -> tuple[FlowState, float, float]:
+    """The free square of liquid of :func:`laplace_square`, at rest: (its
+    :class:`.flow.FlowState`, the radius R = side / sqrt(pi) of the disc of the same area
+    in m, the viscous time rho0 R^2 / mu in s)."""
+    dx = side / n
+    h = h_factor * dx
+    radius = side / math.sqrt(math.pi)
+    # the corners of the square run in at several capillary speeds at first
+    c0 = 30.0 * math.sqrt(sigma / (rho0 * radius))
+    mu = ohnesorge * math.sqrt(rho0 * sigma * radius)
+    params = FluidParams(density=rho0, sound_speed=c0, eos_gamma=7.0, viscosity=mu,
+                         surface_tension=sigma, dsigma_dT=0.0, gravity=(0.0, 0.0),
+                         carman_kozeny=0.0, surface_model=surface_model)
+    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    x = (i.ravel() + 0.5) * dx
+    z = (k.ravel() + 0.5) * dx
+    if jitter:
+        shift = np.random.default_rng(seed).uniform(-jitter, jitter, (2, x.size)) * dx
+        x, z = x + shift[0], z + shift[1]
+    st = FlowState(x=x, z=z, mass=np.full(x.size, rho0 * dx * dx),
+                   phase=np.full(x.size, FLUID, dtype=np.int8), dx=dx, h=h, params=params)
+    return st, radius, rho0 * radius ** 2 / mu
+
+
 def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: float = 1.0,
                    ohnesorge: float = 0.25, t_end: float | None = None,
                    h_factor: float = 1.3, surface_model: str = "csf", jitter: float = 0.0,
@@ -117,25 +143,10 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     (:data:`.fluid.SURFACE_MODELS`); ``jitter``: start positions displaced by up to
     +-``jitter`` dx in each direction (uniform, from ``seed``), a disordered start.
     """
+    st, radius, t_visc = square_patch(n, side, sigma, rho0, ohnesorge, h_factor, surface_model,
+                                      jitter, seed)
     dx = side / n
-    h = h_factor * dx
-    radius = side / math.sqrt(math.pi)
     dp_exact = sigma / radius
-    # the corners of the square run in at several capillary speeds at first
-    c0 = 30.0 * math.sqrt(sigma / (rho0 * radius))
-    mu = ohnesorge * math.sqrt(rho0 * sigma * radius)
-    params = FluidParams(density=rho0, sound_speed=c0, eos_gamma=7.0, viscosity=mu,
-                         surface_tension=sigma, dsigma_dT=0.0, gravity=(0.0, 0.0),
-                         carman_kozeny=0.0, surface_model=surface_model)
-    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    x = (i.ravel() + 0.5) * dx
-    z = (k.ravel() + 0.5) * dx
-    if jitter:
-        shift = np.random.default_rng(seed).uniform(-jitter, jitter, (2, x.size)) * dx
-        x, z = x + shift[0], z + shift[1]
-    st = FlowState(x=x, z=z, mass=np.full(x.size, rho0 * dx * dx),
-                   phase=np.full(x.size, FLUID, dtype=np.int8), dx=dx, h=h, params=params)
-    t_visc = rho0 * radius ** 2 / mu
     run(st, t_end if t_end is not None else 2.0 * t_visc)
     f = st.fields()
     xc, zc = st.x.mean(), st.z.mean()
@@ -145,7 +156,7 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
     r_s = r[surf]
     sector = ((np.arctan2(st.z - zc, st.x - xc) + np.pi) / (2.0 * np.pi) * 24).astype(int) % 24
     outline = np.array([r[sector == k].max() for k in range(24) if np.any(sector == k)])
-    return {"dx": dx, "n": x.size, "steps": st.steps, "radius": radius, "dp": p_in,
+    return {"dx": dx, "n": st.x.size, "steps": st.steps, "radius": radius, "dp": p_in,
             "x": st.x.copy(), "z": st.z.copy(), "p_mech": f["p_mech"].copy(),
             "dp_exact": dp_exact, "error": abs(p_in - dp_exact) / dp_exact,
             "circularity": float(outline.std() / outline.mean()),
