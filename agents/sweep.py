@@ -248,7 +248,10 @@ def one_numba_thread() -> None:
     threads each would oversubscribe two cores and run slower than either alone."""
     import numba
 
+    from lpbf_env.threads import set_process_cap
+
     numba.set_num_threads(1)
+    set_process_cap(1)  # the plants' "auto" thread policy keeps to it
 
 
 def _call(job: tuple[Callable[..., Any], int, Mapping[str, Any]]) -> tuple[int, Any]:

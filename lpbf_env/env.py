@@ -159,8 +159,10 @@ class LPBFLayerEnv(gym.Env):
     ``layer``: index of the layer just printed; ``next_layer``; ``next_mask``:
     bool (N,), laser-on set of the layer to print next (also in ``reset``'s
     info; all False after the last layer); ``surface_temperature_end_of_scan``:
-    K; ``timings``: wall seconds per phase (powder, scan, cool, measure, total),
-    a :class:`Timings` mapping (always equal to another, being wall-clock);
+    K; ``timings``: wall seconds per phase (powder, scan, cool, measure, total; and
+    within scan and cooling: conduction, flow, rebinning, segment_measures) and the
+    Numba ``threads`` used, a :class:`Timings` mapping (always equal to another, being
+    measurements of the machine);
     ``energy_balance``: J/m (laser_input, laser_expected, beam_off_part,
     surface_losses, base_plate, powder_added, internal_change, residual,
     relative_residual = |residual| / laser_input);
@@ -179,6 +181,10 @@ class LPBFLayerEnv(gym.Env):
     configuration past one is refused with a ``ValueError`` naming the fields, see
     :mod:`lpbf_env.budget`); a degenerate scene warns with
     :class:`lpbf_env.budget.DegenerateSceneWarning`.
+    ``threads="auto"`` (default) or a count: the Numba threads of the plant's kernels;
+    ``"auto"`` measures the cores other processes keep busy and uses the free ones
+    (one thread in a vector env's or sweep's worker process), see
+    :mod:`lpbf_env.threads`. The results do not depend on it.
     ``render_mode="rgb_array"``: the temperature field with the melt pool outline
     (a plant with moving particles: the particles coloured by fraction of fluid,
     with the melt's velocity).
@@ -191,7 +197,8 @@ class LPBFLayerEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, config: PlantConfig | None = None,
                  vtk_dir: str | None = None, vtk_every: int | None = None,
-                 limits: WorkLimits | dict | None = None, **overrides: Any):
+                 limits: WorkLimits | dict | None = None, threads: int | str = "auto",
+                 **overrides: Any):
         self._vtk_setup(vtk_dir, vtk_every)
         geom = overrides.get("geometry")
         if geom is not None and not isinstance(geom, str) and "n_layers" not in overrides:
@@ -204,7 +211,7 @@ class LPBFLayerEnv(gym.Env):
         self.limits = resolve_limits(limits)
         check_work(self.cfg, self.limits, warn=False)
         self.geometry = make_geometry(p.geometry, p.n_layers, p.n_controls)
-        self.plant = make_plant(self.cfg, self.geometry, self.limits)
+        self.plant = make_plant(self.cfg, self.geometry, self.limits, threads)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}; supported: "
                              f"{self.metadata['render_modes']}")

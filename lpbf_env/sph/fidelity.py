@@ -30,14 +30,17 @@ if tuple(DRIVERS) != FIDELITIES:  # the configuration validates the name against
 
 
 def make_plant(cfg: PlantConfig, geometry: Geometry | None = None,
-               limits: budget.WorkLimits | dict | None = None) -> ThermalPlant:
+               limits: budget.WorkLimits | dict | None = None,
+               threads: int | str = "auto") -> ThermalPlant:
     """The plant of ``cfg.fidelity`` (:data:`DRIVERS`) on ``geometry`` (default: the
     configuration's), within the caps ``limits`` (default
     :data:`lpbf_env.budget.DEFAULT_LIMITS`; a configuration past one raises
-    :class:`lpbf_env.budget.WorkLimitError`, a ``ValueError``)."""
+    :class:`lpbf_env.budget.WorkLimitError`, a ``ValueError``), its kernels on
+    ``threads`` Numba threads (:mod:`lpbf_env.threads`: ``"auto"``, the cores other
+    processes leave free, or a count)."""
     if not isinstance(cfg, PlantConfig):
         raise TypeError(f"cfg must be a PlantConfig, got {type(cfg).__name__}")
-    return DRIVERS[cfg.fidelity](cfg, geometry, limits)
+    return DRIVERS[cfg.fidelity](cfg, geometry, limits, threads)
 
 
 __all__ = ["DRIVERS", "make_plant"]

@@ -17,6 +17,7 @@ import numpy as np
 from .. import budget
 from ..config import PlantConfig
 from ..geometry import Geometry, make_geometry
+from ..threads import ThreadPolicy
 from .dem import Bed
 from .integrator import (
     E_BASE_PLATE,
@@ -59,6 +60,13 @@ _CHECK_EVERY = 4
 _CHUNK_WORK = 2e8
 
 
+SUB_PHASES = ("conduction", "flow", "rebinning", "segment_measures")
+"""What ``LayerResult.timings`` breaks the scan and cooling phases into (wall s):
+the thermal kernels (conduction, source, losses, trace), the flow of the melt
+(thermo-fluid: gathering the flow set, its steps, scattering back), re-binning the
+moved particles (thermo-fluid) and the melt pool measures at each segment's end."""
+
+
 @dataclass
 class LayerResult:
     """What one printed layer produced. SI units throughout.
@@ -73,7 +81,11 @@ class LayerResult:
     paper's) and ``depth_liquidus``/``length_liquidus`` (liquidus crossing
     interpolated between particles), see :mod:`.melt_pool`. ``extras`` holds what
     a fidelity adds (the thermo-fluid one: flow steps by limit, peak speed, share
-    of particles in the flow).
+    of particles in the flow). ``timings``: wall seconds of the phases powder, scan,
+    cool, measure and their ``total``; within scan and cooling, by what they did
+    (:data:`SUB_PHASES`: conduction, flow, rebinning, segment_measures); and
+    ``threads``, the Numba threads of the layer's last kernel call (a count, chosen by
+    :mod:`lpbf_env.threads`).
     """
 
     layer: int
@@ -123,11 +135,13 @@ class ThermalPlant:
     particle_class = ParticleSet
 
     def __init__(self, cfg: PlantConfig, geometry: Geometry | None = None,
-                 limits: budget.WorkLimits | dict | None = None):
+                 limits: budget.WorkLimits | dict | None = None, threads: int | str = "auto"):
         if not isinstance(cfg, PlantConfig):
             raise TypeError(f"cfg must be a PlantConfig, got {type(cfg).__name__}")
         # the work of a layer is bounded before anything is built (lpbf_env.budget)
         self.limits = budget.resolve_limits(limits)
+        # Numba threads: measured free cores (lpbf_env.threads); results do not depend on it
+        self.threads = ThreadPolicy(threads)
         self._neighbours = budget.check(cfg, self.limits).neighbours
         self.cfg = cfg
         p = cfg.process
@@ -140,6 +154,7 @@ class ThermalPlant:
         self._rng = np.random.default_rng()
         self._dt_limit = float("nan")
         self._last_columns: np.ndarray | None = None
+        self._clock = dict.fromkeys(SUB_PHASES, 0.0)
 
     # ------------------------------------------------------------------ setup
     def reset(self, seed: int | np.random.SeedSequence | None = None) -> float:
@@ -282,6 +297,8 @@ class ThermalPlant:
         applied = np.where(mask, power, 0.0)
         theta = self.theta
         timings = {}
+        # wall seconds inside the scan and cooling phases, by what they did
+        self._clock = dict.fromkeys(SUB_PHASES, 0.0)
 
         # 1. powder
         t0 = time.perf_counter()
@@ -311,11 +328,13 @@ class ThermalPlant:
             q = cfg.laser.line_power(applied[i])
             tpos, step = self._advance(self.n_seg_steps, i * seg_t, i * seg_t * p.scan_speed, q,
                                        step, trace, tpos, energy)
+            t_measure = time.perf_counter()
             d, l, tp = melt_pool_sample(parts.H, self.mat, parts.ix, parts.iz, parts.kind)
             depth[i], length[i], peak[i] = d * parts.dx, l * parts.dx, tp
             dl, ll = melt_pool_liquidus(parts.H, self.mat, self.mat[MAT_HL], parts.ix, parts.iz,
                                         parts.kind)
             depth_liq[i], length_liq[i] = dl * parts.dx, ll * parts.dx
+            self._clock["segment_measures"] += time.perf_counter() - t_measure
             if self.segment_callback is not None:
                 self.segment_callback(i)
         update_properties(parts.H, parts.kind, self.mat, parts.T, parts.k)
@@ -360,6 +379,8 @@ class ThermalPlant:
         trace[:, 1:3] *= parts.dx
         timings["measure"] = time.perf_counter() - t0
         timings["total"] = sum(timings.values())
+        timings.update(self._clock)
+        timings["threads"] = float(self.threads.current)
         liquidus = p.melt_pool_measure == "liquidus"
         result = LayerResult(
             layer=self.layer, mask=mask.copy(), power=applied,
@@ -446,6 +467,8 @@ class ThermalPlant:
 
     def _advance_call(self, n_steps, t0, x0, line_power, step, trace, tpos, energy):
         parts, cfg = self.particles, self.cfg
+        self.threads.apply()
+        t_call = time.perf_counter()
         t_amb = cfg.process.ambient_temperature
         t_lo = min(t_amb, cfg.process.base_plate_temperature) - _COLD_SLACK
         status, bad, gstep, tpos = advance_set(
@@ -461,6 +484,7 @@ class ThermalPlant:
                                      self._dt_limit, bad, parts.x[bad], parts.z[bad],
                                      float(parts.T[bad]), what)
             raise StabilityError(f"layer {self.layer}: {msg}")
+        self._clock["conduction"] += time.perf_counter() - t_call
         return tpos, gstep
 
     # ------------------------------------------------------------------- views
@@ -476,7 +500,8 @@ class ThermalPlant:
     # attributes that the configuration rebuilds (an env made with the same
     # configuration has them already), hence not part of the saved state; and the
     # observer called after each scan segment (VTK export), which is not state
-    _CONFIG_STATE = ("cfg", "geometry", "mat", "segment_callback", "limits", "_neighbours")
+    _CONFIG_STATE = ("cfg", "geometry", "mat", "segment_callback", "limits", "_neighbours",
+                     "threads", "_clock")
     segment_callback = None
 
     def get_state(self) -> tuple[dict[str, np.ndarray], dict]:

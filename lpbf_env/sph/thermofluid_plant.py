@@ -108,7 +108,8 @@ class ThermoFluidPlant(ThermalPlant):
     # rebuilt from the configuration, or per-layer scratch reset by _begin_layer
     _CONFIG_STATE = ThermalPlant._CONFIG_STATE + ("params", "_fp", "_stats")
 
-    def __init__(self, cfg: PlantConfig, geometry: Geometry | None = None, limits=None):
+    def __init__(self, cfg: PlantConfig, geometry: Geometry | None = None, limits=None,
+                 threads: int | str = "auto"):
         if cfg.powder.model != "rainfall":
             raise ValueError("the thermo-fluid fidelity melts real powder grains: it needs "
                              f"powder='rainfall', got powder model {cfg.powder.model!r}")
@@ -117,7 +118,7 @@ class ThermoFluidPlant(ThermalPlant):
                 f"grain_diameter={cfg.powder.grain_diameter} m is under {MIN_GRAIN_CELLS} dx "
                 f"(dx={cfg.resolution.dx} m): the thermo-fluid fidelity needs grains of at "
                 "least that many particles across (lower dx)")
-        super().__init__(cfg, geometry, limits)
+        super().__init__(cfg, geometry, limits, threads)
         self.params = FluidParams.from_config(cfg.fluid, cfg.material)
         self._fp = self.params.array(cfg.resolution.dx, cfg.resolution.h)
         self._stats: dict = {}
@@ -334,6 +335,7 @@ class ThermoFluidPlant(ThermalPlant):
         s["flow_share_sum"] += share
         s["flow_particles_max"] = max(s["flow_particles_max"], int(idx.size))
         s["flow_wall_s"] += time.perf_counter() - t_wall
+        self._clock["flow"] += time.perf_counter() - t_wall
         self._rebin(np.union1d(idx, resized))
 
     def _rebin(self, dirty: np.ndarray) -> None:
@@ -343,6 +345,7 @@ class ThermoFluidPlant(ThermalPlant):
         self._stats["list_rebuilds"] += int(self.particles.refresh(dirty))
         self._conduction_limit = self._stability_limit()
         self._stats["rebuild_wall_s"] += time.perf_counter() - t0
+        self._clock["rebinning"] += time.perf_counter() - t0
 
     def _update_dt(self) -> None:
         super()._update_dt()
