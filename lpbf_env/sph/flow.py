@@ -84,9 +84,10 @@ smaller sets (or one thread) run the same per-particle code serially, where the
 launch of a threaded loop costs more than it saves (docs/thermofluid.md)."""
 
 # relative cost of a wall particle in the two passes, per list entry against a fluid one
-# (estimates for the split among threads: a wall reads its list in the first pass but
-# computes only its fluid pairs, and has nothing to do in the second)
-_WALL_COST_A, _WALL_COST_B = 0.5, 0.05
+# (estimates for the split among threads: a wall's row holds only its fluid neighbours,
+# :func:`walls_see_fluid`, each a pair to compute in the first pass, and the second pass
+# has nothing to do for it)
+_WALL_COST_A, _WALL_COST_B = 1.0, 0.05
 
 # rows of the per-particle ledger of a corrector step (summed serially, in particle order)
 _L_HEAT, _L_DAMP, _L_SURF, _L_WALL, _L_A2 = range(5)
@@ -258,6 +259,37 @@ def _chunks(indptr, phase, n_chunks, wall_weight):
 
 
 @nb.njit(cache=True)
+def walls_see_fluid(indptr, indices, phase):
+    """The Verlet list with each wall's row cut to its fluid neighbours (in their order;
+    the fluid rows whole): (indptr, indices). A wall enters an evaluation only through
+    its fluid neighbours (its ghost velocity and pressure, :func:`.fluid.wall_state_range`),
+    and a melt pool's set is mostly walls, whose full rows the first pass would otherwise
+    read for nothing; the sums run over the same pairs in the same order, so the results
+    are those of the full list bit for bit."""
+    n = phase.shape[0]
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        k = indptr[i + 1] - indptr[i]
+        if phase[i] != FLUID:
+            k = 0
+            for q in range(indptr[i], indptr[i + 1]):
+                if phase[indices[q]] == FLUID:
+                    k += 1
+        ptr[i + 1] = ptr[i] + k
+    idx = np.empty(ptr[n], dtype=np.int64)
+    for i in range(n):
+        m = ptr[i]
+        wall = phase[i] != FLUID
+        for q in range(indptr[i], indptr[i + 1]):
+            j = indices[q]
+            if wall and phase[j] != FLUID:
+                continue
+            idx[m] = j
+            m += 1
+    return ptr, idx
+
+
+@nb.njit(cache=True)
 def _evaluate_into(threaded, bounds_a, bounds_b, select, mode, dt, marangoni, E, B, S, mass,
                    phase, T, fof, H, indptr, indices, fp, G, F, P, pair_f, R, ledger):
     """Both passes of one evaluation at the state E (volumes and fluid pressures of E
@@ -349,19 +381,21 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
     R = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
          np.zeros(n), np.zeros(n))
     ledger = np.zeros((_N_ROWS, n))
-    P = (np.zeros(n, dtype=np.int64), np.zeros(indices.shape[0], dtype=np.int64))
-    pair_f = np.zeros(indices.shape[0])
+    # the evaluations read the list with the walls' rows cut to their fluid neighbours
+    lptr, lidx = walls_see_fluid(indptr, indices, phase)
+    P = (np.zeros(n, dtype=np.int64), np.zeros(lidx.shape[0], dtype=np.int64))
+    pair_f = np.zeros(lidx.shape[0])
     n_threads = _thread_count() if n >= PARALLEL_MIN else 1
     threaded = n_threads > 1
-    bounds_a = _chunks(indptr, phase, n_threads, _WALL_COST_A)
-    bounds_b = _chunks(indptr, phase, n_threads, _WALL_COST_B)
+    bounds_a = _chunks(lptr, phase, n_threads, _WALL_COST_A)
+    bounds_b = _chunks(lptr, phase, n_threads, _WALL_COST_B)
     rebuilds = 0
     a_max = 0.0
     for s in range(n_steps):
         _evaluate_into(threaded, bounds_a, bounds_b, member, _PREDICT, dt, marangoni, S0, S0, S1,
-                       mass, phase, T, fof, H, indptr, indices, fp, G, F, P, pair_f, R, ledger)
+                       mass, phase, T, fof, H, lptr, lidx, fp, G, F, P, pair_f, R, ledger)
         _evaluate_into(threaded, bounds_a, bounds_b, member, _CORRECT, dt, marangoni, S1, S0, S1,
-                       mass, phase, T, fof, H, indptr, indices, fp, G, F, P, pair_f, R, ledger)
+                       mass, phase, T, fof, H, lptr, lidx, fp, G, F, P, pair_f, R, ledger)
         a_max = 0.0
         for i in range(n):
             if phase[i] != FLUID:
@@ -377,12 +411,13 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
             return status, bad, s + 1, indptr, indices, rebuilds, math.sqrt(a_max), 0.0
         indptr, indices, rebuilt = rebuild_if_needed(x, z, x_ref, z_ref, reach, skin, indptr,
                                                      indices, False)
-        if rebuilt:  # the only allocations inside the loop: the new list and its cache
+        if rebuilt:  # the only allocations inside the loop: the new lists and their cache
             rebuilds += 1
-            P = (P[0], np.zeros(indices.shape[0], dtype=np.int64))
-            pair_f = np.zeros(indices.shape[0])
-            bounds_a = _chunks(indptr, phase, n_threads, _WALL_COST_A)
-            bounds_b = _chunks(indptr, phase, n_threads, _WALL_COST_B)
+            lptr, lidx = walls_see_fluid(indptr, indices, phase)
+            P = (P[0], np.zeros(lidx.shape[0], dtype=np.int64))
+            pair_f = np.zeros(lidx.shape[0])
+            bounds_a = _chunks(lptr, phase, n_threads, _WALL_COST_A)
+            bounds_b = _chunks(lptr, phase, n_threads, _WALL_COST_B)
     v2 = 0.0
     for i in range(n):
         if phase[i] == FLUID:

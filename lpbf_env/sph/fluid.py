@@ -325,7 +325,7 @@ def wall_state_range(lo, hi, x, z, u, w, rho, p, phase, indptr, indices, fp, ug,
         xi = x[i]
         zi = z[i]
         for q in range(indptr[i], indptr[i + 1]):
-            j = indices[q]
+            j = nb.uint64(indices[q])  # unsigned: no wraparound test
             if phase[j] != FLUID:
                 continue
             dx = xi - x[j]
@@ -429,7 +429,7 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_
         pwx = 0.0  # sum_wall V_w p_hyd F r_iw    (x -1/(C_g rho_i): unpaired wall pressure)
         pwz = 0.0
         for m in range(indptr[i], pair_end[i]):
-            j = pair_j[m]
+            j = nb.uint64(pair_j[m])  # unsigned: no wraparound test
             dx = xi - x[j]
             dz = zi - z[j]
             r2 = dx * dx + dz * dz
@@ -491,7 +491,7 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_
             cx = 0.0
             cz = 0.0
             for m in range(indptr[i], indptr[i + 1]):
-                j = indices[m]
+                j = nb.uint64(indices[m])  # unsigned: no wraparound test
                 ex = xi - x[j]
                 ez = zi - z[j]
                 r2 = ex * ex + ez * ez

@@ -119,7 +119,7 @@ def colour_range(lo, hi, select, x, z, vol, f, with_gradient, indptr, indices, h
         s1 = 0.0
         m = indptr[i]
         for p in range(indptr[i], indptr[i + 1]):
-            j = indices[p]
+            j = nb.uint64(indices[p])  # unsigned: no wraparound test
             dx = xi - x[j]
             dz = zi - z[j]
             r2 = dx * dx + dz * dz
@@ -223,7 +223,7 @@ def curvature_range(lo, hi, x, z, vol, nx, nz, reliable, member, indptr, pair_en
         num = 0.0
         den = 0.0
         for m in range(indptr[i], pair_end[i]):
-            j = pair_j[m]
+            j = nb.uint64(pair_j[m])  # unsigned: no wraparound test
             if reliable[j] == 0 or member[j] == 0:
                 continue
             dx = xi - x[j]

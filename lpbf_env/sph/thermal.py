@@ -186,7 +186,7 @@ def conduction_update(indptr, indices, G, T, k, mass, kind, grain, m, dt, H):
         gi = grain[i]
         acc = 0.0
         for p in range(indptr[i], indptr[i + 1]):
-            j = indices[p]
+            j = nb.uint64(indices[p])  # unsigned: no wraparound test
             acc += G[p] * pair_conductivity(ki, k[j], Ti, T[j], pi, kind[j] == POWDER,
                                             gi >= 0 and grain[j] == gi, m) * (T[j] - Ti)
         H[i] += dt * 4.0 * acc / mass[i]
@@ -201,7 +201,7 @@ def fixed_boundary_power(fixed_idx, indptr, indices, G, T, k, kind, m):
         ki = k[i]
         Ti = T[i]
         for p in range(indptr[i], indptr[i + 1]):
-            j = indices[p]
+            j = nb.uint64(indices[p])  # unsigned: no wraparound test
             # the base plate belongs to no grain
             total += 4.0 * G[p] * pair_conductivity(ki, k[j], Ti, T[j], False,
                                                     kind[j] == POWDER, False, m) * (T[j] - Ti)
