@@ -10,7 +10,12 @@ Python overhead is per segment, not per step. Each step:
 4. H += dt * laser source        (:func:`.thermal.laser_deposit`, beam at mid-step)
 5. H -= dt * surface losses      (:func:`.thermal.surface_losses`)
 
-All right-hand sides use the temperatures of the start of the step. Every
+All right-hand sides use the temperatures of the start of the step. Steps 3 and 1 of
+the next step share one pass over the particles
+(:func:`.thermal.conduction_and_properties`, into a second set of T, k and kind that
+the next step then reads), and only the particles the source and the losses change
+afterwards (the columns under the beam, the columns' top particles) are recomputed:
+the same values as two passes, bit for bit, at one pass. Every
 ``check_every`` steps the temperatures are checked (finite, not below
 ``t_lo``, not above ``t_hi``); the first offending particle stops the run and
 is returned to the caller, which raises :class:`.stability.StabilityError`.
@@ -24,11 +29,13 @@ import numpy as np
 from .melt_pool import melt_pool_sample
 from .thermal import (
     FIXED,
-    conduction_update,
+    beam_columns,
+    conduction_and_properties,
     fixed_boundary_power,
     laser_deposit,
     surface_losses,
     update_properties,
+    update_properties_range,
 )
 
 OK, NONFINITE, TOO_COLD, TOO_HOT = 0, 1, 2, 3
@@ -67,31 +74,61 @@ def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx
     :data:`E_LASER`, :data:`E_LOSSES`, :data:`E_BASE_PLATE`).
     Returns (status, particle, global step at failure, new trace_pos).
     """
+    # this step's properties (Ta, ka, kinda) and the next step's (Tb, kb, kindb): the
+    # caller's arrays and a scratch set, swapped after every step
+    Ta, ka, kinda = T, k, kind
+    Tb, kb, kindb = np.empty_like(T), np.empty_like(k), kind.copy()
+    swapped = False
+    update_properties(H, kind, mat, T, k)
     for s in range(n_steps):
         gstep = step0 + s
         t = t0 + s * dt
-        update_properties(H, kind, mat, T, k)
         if check_every > 0 and gstep % check_every == 0:
-            status, bad = _check(T, kind, t_lo, t_hi)
+            status, bad = _check(Ta, kinda, t_lo, t_hi)
             if status != OK:
+                _into_callers(swapped, Ta, ka, kinda, T, k, kind)
                 return status, bad, gstep, trace_pos
-        energy[E_BASE_PLATE] += dt * fixed_boundary_power(fixed_idx, indptr, indices, G, T, k,
-                                                          kind, mat)
-        conduction_update(indptr, indices, G, T, k, mass, kind, grain, mat, dt, H)
+        energy[E_BASE_PLATE] += dt * fixed_boundary_power(fixed_idx, indptr, indices, G, Ta,
+                                                          ka, kinda, mat)
+        conduction_and_properties(indptr, indices, G, Ta, ka, mass, kinda, grain, mat, dt, H,
+                                  Tb, kb, kindb)
         xl = x_laser0 + speed * (s + 0.5) * dt
         energy[E_LASER] += dt * laser_deposit(xl, line_power, beam_radius, beta, dx, col_x,
-                                              col_ptr, z, kind, mass, dt, H)
-        energy[E_LOSSES] += dt * surface_losses(top_idx, T, mass, dx, emissivity, h_conv, t_amb,
-                                                dt, H)
+                                              col_ptr, z, kinda, mass, dt, H)
+        energy[E_LOSSES] += dt * surface_losses(top_idx, Ta, mass, dx, emissivity, h_conv,
+                                                t_amb, dt, H)
+        # the particles the source and the losses changed after the pass
+        if line_power > 0.0:
+            c_lo, c_hi = beam_columns(xl, beam_radius, col_x)
+            if c_hi > c_lo:
+                update_properties_range(col_ptr[c_lo], col_ptr[c_hi], H, kinda, mat, Tb, kb,
+                                        kindb)
+        for q in range(top_idx.shape[0]):
+            i = top_idx[q]
+            update_properties_range(i, i + 1, H, kinda, mat, Tb, kb, kindb)
+        Ta, Tb = Tb, Ta
+        ka, kb = kb, ka
+        kinda, kindb = kindb, kinda
+        swapped = not swapped
         if trace_stride > 0 and (gstep + 1) % trace_stride == 0 and trace_pos < trace.shape[0]:
-            d, l, tp = melt_pool_sample(H, mat, ix, iz, kind)
+            d, l, tp = melt_pool_sample(H, mat, ix, iz, kinda)
             trace[trace_pos, 0] = t + dt
             trace[trace_pos, 1] = d
             trace[trace_pos, 2] = l
             trace[trace_pos, 3] = tp
             trace[trace_pos, 4] = x_laser0 + speed * (s + 1) * dt
             trace_pos += 1
+    _into_callers(swapped, Ta, ka, kinda, T, k, kind)
     return OK, -1, step0 + n_steps, trace_pos
+
+
+@nb.njit(cache=True)
+def _into_callers(swapped, Ta, ka, kinda, T, k, kind):
+    # the last properties computed (of the final H), into the caller's arrays
+    if swapped:
+        T[:] = Ta
+        k[:] = ka
+        kind[:] = kinda
 
 
 def advance_set(parts, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius, beta,

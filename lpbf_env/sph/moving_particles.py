@@ -91,9 +91,18 @@ class MovingParticleSet(ParticleSet):
         """Bin and sort by (column, z) the particles' state and the ``derived``
         per-particle arrays; returns the order (new label -> old label)."""
         order = self._order()
-        for name in self._MOVING + derived:
-            setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
-        self._apply_order(order)
+        # only the labels in [lo, hi] change (after a flow step: the melt's short range)
+        moved = np.flatnonzero(order != np.arange(order.size))
+        if moved.size == 0:
+            return order
+        lo, hi = int(moved[0]), int(moved[-1]) + 1
+        part = order[lo:hi]
+        for name in self._MOVING + derived + self._ORDERED:
+            a = getattr(self, name)
+            if not (a.flags.writeable and a.flags.c_contiguous):  # e.g. loaded read-only
+                a = np.array(a)
+                setattr(self, name, a)
+            a[lo:hi] = a[part]
         return order
 
     def rebuild(self) -> None:

@@ -109,8 +109,15 @@ def update_rows(x, z, radius, indptr, indices, payload, perm, dirty, moved):
     """
     n = x.shape[0]
     inv = np.empty(n, dtype=np.int64)
+    # the labels the permutation changes lie in [lo, hi] (a melt pool's particles change
+    # columns or pass each other: a short range); a clean row's other entries keep theirs
+    lo = n
+    hi = -1
     for i in range(n):
         inv[perm[i]] = i
+        if perm[i] != i:
+            lo = min(lo, i)
+            hi = max(hi, i)
     # cells over the dirty rows' bounding box plus the radius; only particles inside
     # can be their neighbours
     xmin = np.inf
@@ -155,10 +162,17 @@ def update_rows(x, z, radius, indptr, indices, payload, perm, dirty, moved):
         p1 = new_ptr[i + 1]
         if not dirty[i]:
             q = indptr[perm[i]]
+            relabelled = False
             for p in range(p0, p1):
-                new_idx[p] = inv[indices[q]]
+                j = indices[q]
+                if lo <= j <= hi:
+                    j = inv[j]
+                    relabelled = True
+                new_idx[p] = j
                 new_pay[p] = payload[q]
                 q += 1
+            if not relabelled:  # still sorted
+                continue
             # insertion sort carrying the payload: rows are short, mostly in order
             for a in range(p0 + 1, p1):
                 ka = new_idx[a]

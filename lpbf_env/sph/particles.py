@@ -79,8 +79,11 @@ class ParticleSet:
     def _order(self) -> np.ndarray:
         return np.lexsort((self.iz, self.ix))
 
+    # the per-particle state arrays that follow a re-ordering of the particles
+    _ORDERED = ("x", "z", "ix", "iz", "kind", "layer", "grain", "H", "mass", "vol")
+
     def _apply_order(self, order: np.ndarray) -> None:
-        for name in ("x", "z", "ix", "iz", "kind", "layer", "grain", "H", "mass", "vol"):
+        for name in self._ORDERED:
             setattr(self, name, np.ascontiguousarray(getattr(self, name)[order]))
 
     def _list_radius(self) -> float:
@@ -100,7 +103,10 @@ class ParticleSet:
 
     def _columns(self) -> None:
         """Column pointers, centres, top particles and the base plate's particles."""
-        cols, starts = np.unique(self.ix, return_index=True)
+        # ix is sorted: a column starts where it changes
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(self.ix)) + 1]) if self.n \
+            else np.zeros(0, dtype=np.int64)
+        cols = self.ix[starts]
         if not np.array_equal(cols, np.arange(cols.size)):
             raise RuntimeError("every lattice column must hold at least one particle")
         # rows of a column must be contiguous for the Beer-Lambert depth below the surface

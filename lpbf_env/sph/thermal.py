@@ -105,6 +105,23 @@ def fraction_of_fluid(H, m):
     return min(1.0, max(0.0, f))
 
 
+@nb.njit(cache=True, inline="always")
+def _properties(i, H, kind, m, T, k, kind_out):
+    # T, k and the kind of particle i from its H (see update_properties); reads kind[i],
+    # writes kind_out[i] (the same array, or the next step's)
+    Ti = temperature(H[i], m)
+    T[i] = Ti
+    ki = m[MAT_K0] + m[MAT_K1] * Ti
+    kd = kind[i]
+    if kd == POWDER:
+        if H[i] > m[MAT_HS]:
+            kd = SOLID
+        else:
+            ki *= m[MAT_PRATIO]
+    kind_out[i] = kd
+    k[i] = ki
+
+
 @nb.njit(cache=True, parallel=True)
 def update_properties(H, kind, m, T, k):
     """T (K) and conductivity k (W/(m K)) from H. Loose powder conducts with the
@@ -112,15 +129,15 @@ def update_properties(H, kind, m, T, k):
     liquid bridges bond it to its neighbours (liquid-phase sintering) and it is
     part of the solid for good (kind POWDER -> SOLID)."""
     for i in nb.prange(H.shape[0]):
-        Ti = temperature(H[i], m)
-        T[i] = Ti
-        ki = m[MAT_K0] + m[MAT_K1] * Ti
-        if kind[i] == POWDER:
-            if H[i] > m[MAT_HS]:
-                kind[i] = SOLID
-            else:
-                ki *= m[MAT_PRATIO]
-        k[i] = ki
+        _properties(i, H, kind, m, T, k, kind)
+
+
+@nb.njit(cache=True)
+def update_properties_range(lo, hi, H, kind, m, T, k, kind_out):
+    """:func:`update_properties` of the particles ``lo`` to ``hi`` - 1, reading the kinds
+    from ``kind`` and writing them to ``kind_out``."""
+    for i in range(lo, hi):
+        _properties(i, H, kind, m, T, k, kind_out)
 
 
 @nb.njit(cache=True, inline="always")
@@ -172,24 +189,68 @@ def pair_conductivity(ki, kj, Ti, Tj, powder_i, powder_j, same_grain, m):
     return ki * kj / (ki + kj)
 
 
+@nb.njit(cache=True, inline="always")
+def _conduction_rate(i, indptr, indices, G, T, k, kind, grain, m):
+    # sum_j G_ij 4 k_i k_j / (k_i + k_j) (T_j - T_i) of particle i, W/m
+    ki = k[i]
+    Ti = T[i]
+    pi = kind[i] == POWDER
+    gi = grain[i]
+    acc = 0.0
+    for p in range(indptr[i], indptr[i + 1]):
+        j = nb.uint64(indices[p])  # unsigned: no wraparound test
+        acc += G[p] * pair_conductivity(ki, k[j], Ti, T[j], pi, kind[j] == POWDER,
+                                        gi >= 0 and grain[j] == gi, m) * (T[j] - Ti)
+    return 4.0 * acc
+
+
 @nb.njit(cache=True, parallel=True)
 def conduction_update(indptr, indices, G, T, k, mass, kind, grain, m, dt, H):
     """Forward-Euler conduction update of H (J/kg) for every non-fixed particle.
     ``grain``: the resolved powder grain a particle belongs to (the thermo-fluid
     fidelity's grains), or -1 (lattice particles)."""
     for i in nb.prange(H.shape[0]):
-        if kind[i] == FIXED:
-            continue
-        ki = k[i]
-        Ti = T[i]
-        pi = kind[i] == POWDER
-        gi = grain[i]
-        acc = 0.0
-        for p in range(indptr[i], indptr[i + 1]):
-            j = nb.uint64(indices[p])  # unsigned: no wraparound test
-            acc += G[p] * pair_conductivity(ki, k[j], Ti, T[j], pi, kind[j] == POWDER,
-                                            gi >= 0 and grain[j] == gi, m) * (T[j] - Ti)
-        H[i] += dt * 4.0 * acc / mass[i]
+        if kind[i] != FIXED:
+            H[i] += dt * _conduction_rate(i, indptr, indices, G, T, k, kind, grain, m) / mass[i]
+
+
+@nb.njit(cache=True, parallel=True)
+def conduction_and_properties(indptr, indices, G, T, k, mass, kind, grain, m, dt, H, T_next,
+                              k_next, kind_next):
+    """:func:`conduction_update`, and in the same pass over the particles the properties
+    of the updated H (:func:`update_properties`) into ``T_next``, ``k_next``,
+    ``kind_next`` (the next step's; the pass reads only this step's T, k, kind). Where a
+    source changes H after this pass, the caller recomputes those particles
+    (:func:`update_properties_range`); the result is then that of the two separate
+    passes, bit for bit, at one pass over the particles instead of two."""
+    for i in nb.prange(H.shape[0]):
+        if kind[i] != FIXED:
+            H[i] += dt * _conduction_rate(i, indptr, indices, G, T, k, kind, grain, m) / mass[i]
+        _properties(i, H, kind, m, T_next, k_next, kind_next)
+
+
+@nb.njit(cache=True)
+def beam_columns(x_laser, beam_radius, col_x):
+    """(first, end) of the columns (sorted centres ``col_x``, m) within 3R of the beam
+    centre ``x_laser`` (m): the columns :func:`laser_deposit` heats."""
+    ncol = col_x.shape[0]
+    reach = 3.0 * beam_radius
+    lo, hi = 0, ncol
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if col_x[mid] < x_laser - reach:
+            lo = mid + 1
+        else:
+            hi = mid
+    c_lo = lo
+    lo, hi = c_lo, ncol
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if col_x[mid] <= x_laser + reach:
+            lo = mid + 1
+        else:
+            hi = mid
+    return c_lo, lo
 
 
 @nb.njit(cache=True)
@@ -226,25 +287,8 @@ def laser_deposit(x_laser, line_power, beam_radius, beta, dx, col_x, col_ptr, z,
     """
     if line_power <= 0.0:
         return 0.0
-    ncol = col_x.shape[0]
-    reach = 3.0 * beam_radius
     # columns are sorted by x: bisect the illuminated range [x_l - 3R, x_l + 3R]
-    lo, hi = 0, ncol
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if col_x[mid] < x_laser - reach:
-            lo = mid + 1
-        else:
-            hi = mid
-    c_lo = lo
-    lo, hi = c_lo, ncol
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if col_x[mid] <= x_laser + reach:
-            lo = mid + 1
-        else:
-            hi = mid
-    c_hi = lo
+    c_lo, c_hi = beam_columns(x_laser, beam_radius, col_x)
     s2 = math.sqrt(2.0) / beam_radius
     total = 0.0
     for c in range(c_lo, c_hi):
