@@ -366,6 +366,50 @@ def test_fused_evaluation_equals_the_separate_kernels(n_x, n_z):
         assert np.array_equal(f[k], v), k
 
 
+def test_walls_seeing_only_fluid_change_nothing():
+    """The evaluations read each wall's row cut to its fluid neighbours
+    (flow.walls_see_fluid): the walls' ghost velocities and pressures and every fluid
+    rate are those of the full list, bit for bit (the mean-field cohesion included,
+    whose fluid rows reach the walls)."""
+    from lpbf_env.sph.flow import walls_see_fluid
+
+    st = _pool(20, 10)
+    st = FlowState(x=st.x, z=st.z, mass=st.mass, phase=st.phase, dx=st.dx, h=st.h,
+                   params=fv.lab_params(density=1000.0, sound_speed=3.0,
+                                        viscosity=0.5 * 1.3 * st.dx * 1000.0,
+                                        surface_tension=0.02, dsigma_dT=-2e-6,
+                                        surface_tension_temperature=0.0, gravity=(0.0, -10.0),
+                                        carman_kozeny=1e3, surface_model="meanfield"),
+                   u=st.u, w=st.w, rho=st.rho, T=st.T, fof=st.fof)
+    lp, li = walls_see_fluid(st.indptr, st.indices, st.phase)
+    fl = st.phase == FLUID
+    n = st.x.size
+    for i in range(n):  # the cut rows: a wall's fluid neighbours in order, fluid rows whole
+        row = st.indices[st.indptr[i]:st.indptr[i + 1]]
+        want = row if fl[i] else row[fl[row]]
+        assert np.array_equal(li[lp[i]:lp[i + 1]], want)
+    assert li.size < 0.8 * st.indices.size  # the walls' rows were cut
+    res = []
+    for ip, ind in ((st.indptr, st.indices), (lp, li)):
+        vol, p, ug, wg, c, gx, gz, nx, nz, kap, tx, tz = (np.zeros(n) for _ in range(12))
+        rel = np.zeros(n, dtype=np.int8)
+        member = fl.astype(np.int8)
+        rho = st.rho.copy()
+        volumes_and_pressure(rho, st.mass, st.phase, st.fp, vol, p)
+        wall_state(st.x, st.z, st.u, st.w, rho, p, st.phase, ip, ind, st.fp, ug, wg)
+        colour_gradient(st.x, st.z, vol, ip, ind, st.h, c, gx, gz)
+        unit_normals(gx, gz, st.h, st.params.normal_threshold, nx, nz, rel)
+        curvature(st.x, st.z, vol, nx, nz, rel, member, ip, ind, st.h, kap)
+        corrected_gradient(st.x, st.z, vol, st.T, ip, ind, st.h, tx, tz)
+        out = {k: np.zeros(n) for k in ("drho", "au", "aw", "sx", "sz", "q", "pw")}
+        rates(st.x, st.z, st.u, st.w, rho, p, vol, st.mass, st.phase, ug, wg, st.T, gx, gz,
+              nx, nz, rel, kap, tx, tz, ip, ind, st.fp, *out.values())
+        res.append({"ug": ug, "wg": wg, "p": p, **{k: v[fl] for k, v in out.items()}})
+    assert np.abs(res[0]["sx"]).max() > 0 and np.abs(res[0]["ug"]).max() > 0
+    for k in res[0]:
+        assert np.array_equal(res[0][k], res[1][k]), k
+
+
 def test_flow_is_bitwise_deterministic_across_thread_counts():
     if numba.config.NUMBA_NUM_THREADS < 2:
         pytest.skip("needs two Numba threads")

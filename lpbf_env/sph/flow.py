@@ -46,6 +46,7 @@ from .fluid import (
     FP_GZ,
     FP_H,
     FP_MFA,
+    FP_MFH,
     FP_MU,
     FP_NTH,
     FP_RHO0,
@@ -60,7 +61,7 @@ from .fluid import (
     volumes_and_pressure,
     wall_state_range,
 )
-from .mean_field import mechanical_pressure
+from .mean_field import cohesion_range, mechanical_pressure
 from .stability import StabilityError, binding_limit, flow_dt_limits
 from .surface import colour_range, curvature_range, normals_range
 
@@ -98,23 +99,25 @@ _RATES_ONLY, _PREDICT, _CORRECT = range(3)
 
 # An evaluation's arrays travel in tuples (Numba passes them by reference):
 #   state S = (x, z, u, w, rho, vol, p)
-#   geometry G = (ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, rd): ghost velocities,
-#       kernel sum, grad c, normals, grad T, curvature, dynamic density
+#   geometry G = (ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, rd, cohx, cohz): ghost
+#       velocities, kernel sum, grad c, normals, grad T, curvature, dynamic density, the
+#       mean-field cohesion's pair sums
 #   flags F = (reliable, member)
 #   pair cache P = (pair_end, pair_j) and pair_f (see surface.colour_range)
 #   rates R = (drho, au, aw, sx, sz, q, pw, damp)
 
 
 @nb.njit(cache=True)
-def _surface_and_walls(lo, hi, select, marangoni, S, phase, T, indptr, indices, fp, G, F, P,
-                       pair_f):
+def _surface_and_walls(lo, hi, select, marangoni, S, mass, phase, T, indptr, indices, fp, G, F,
+                       P, pair_f):
     """First pass of an evaluation over the particles ``lo`` to ``hi`` - 1 of the state S:
     ghost velocities and diagnostic pressure of the walls (p and rho written into S); for the
     particles with ``select`` set, the kernel sum, colour gradient and, if
     ``marangoni``, the corrected grad T in one neighbour loop that also records the
-    pair cache, then the normals. Each particle writes only its own entries."""
+    pair cache, then the normals; for the fluid, the mean-field cohesion's pair sums
+    (:func:`.mean_field.cohesion_range`). Each particle writes only its own entries."""
     x, z, u, w, rho, vol, p = S
-    ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, rd = G
+    ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, rd, cohx, cohz = G
     reliable, member = F
     pair_end, pair_j = P
     h = fp[FP_H]
@@ -123,6 +126,8 @@ def _surface_and_walls(lo, hi, select, marangoni, S, phase, T, indptr, indices, 
     colour_range(lo, hi, select, x, z, vol, T, marangoni, indptr, indices, h, c, gcx, gcz, gtx,
                  gtz, pair_end, pair_j, pair_f)
     normals_range(lo, hi, select, gcx, gcz, h, fp[FP_NTH], nx, nz, reliable)
+    if fp[FP_MFA] != 0.0:
+        cohesion_range(lo, hi, member, x, z, mass, indptr, indices, fp[FP_MFH], cohx, cohz)
 
 
 @nb.njit(cache=True)
@@ -190,7 +195,7 @@ def _rates_and_update(lo, hi, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
     particle reads its neighbours only in E and writes only its own entries of R, S or B,
     so the pass is a race-free gather."""
     x, z, u, w, rho, vol, p = E
-    ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, rd = G
+    ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, rd, cohx, cohz = G
     reliable, member = F
     pair_end, pair_j = P
     drho, au, aw, sx, sz, q, pw, damp = R
@@ -198,8 +203,8 @@ def _rates_and_update(lo, hi, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
         curvature_range(lo, hi, x, z, vol, nx, nz, reliable, member, indptr, pair_end, pair_j,
                         pair_f, kappa)
     rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gcx, gcz, nx, nz,
-                reliable, kappa, gtx, gtz, indptr, indices, pair_end, pair_j, pair_f, fp, drho,
-                au, aw, sx, sz, q, pw)
+                reliable, kappa, gtx, gtz, cohx, cohz, indptr, pair_end, pair_j, pair_f, fp,
+                drho, au, aw, sx, sz, q, pw)
     if mode == _PREDICT:
         _predict(lo, hi, dt, B, S, mass, phase, fof, fp, R)
     elif mode == _CORRECT:
@@ -207,12 +212,12 @@ def _rates_and_update(lo, hi, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
 
 
 @nb.njit(cache=True, parallel=True)
-def _surface_and_walls_threaded(bounds, select, marangoni, S, phase, T, indptr, indices, fp, G,
-                                F, P, pair_f):
+def _surface_and_walls_threaded(bounds, select, marangoni, S, mass, phase, T, indptr, indices,
+                                fp, G, F, P, pair_f):
     """:func:`_surface_and_walls` over the chunks ``bounds`` in parallel."""
     for t in nb.prange(bounds.shape[0] - 1):
-        _surface_and_walls(bounds[t], bounds[t + 1], select, marangoni, S, phase, T, indptr,
-                           indices, fp, G, F, P, pair_f)
+        _surface_and_walls(bounds[t], bounds[t + 1], select, marangoni, S, mass, phase, T,
+                           indptr, indices, fp, G, F, P, pair_f)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -295,14 +300,14 @@ def _evaluate_into(threaded, bounds_a, bounds_b, select, mode, dt, marangoni, E,
     """Both passes of one evaluation at the state E (volumes and fluid pressures of E
     already set), serial or threaded."""
     if threaded:
-        _surface_and_walls_threaded(bounds_a, select, marangoni, E, phase, T, indptr, indices,
-                                    fp, G, F, P, pair_f)
+        _surface_and_walls_threaded(bounds_a, select, marangoni, E, mass, phase, T, indptr,
+                                    indices, fp, G, F, P, pair_f)
         _rates_and_update_threaded(bounds_b, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
                                    indices, fp, G, F, P, pair_f, R, ledger)
     else:
         n = phase.shape[0]
-        _surface_and_walls(0, n, select, marangoni, E, phase, T, indptr, indices, fp, G, F, P,
-                           pair_f)
+        _surface_and_walls(0, n, select, marangoni, E, mass, phase, T, indptr, indices, fp, G,
+                           F, P, pair_f)
         _rates_and_update(0, n, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, indices, fp,
                           G, F, P, pair_f, R, ledger)
 
@@ -321,7 +326,7 @@ def evaluate(x, z, u, w, rho, mass, phase, T, indptr, indices, fp, marangoni, vo
     bounds_a = _chunks(indptr, phase, n_threads, _WALL_COST_A)
     bounds_b = _chunks(indptr, phase, n_threads, _WALL_COST_B)
     S = (x, z, u, w, rho, vol, p)
-    G = (ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, np.zeros(n))
+    G = (ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, np.zeros(n), np.zeros(n), np.zeros(n))
     P = (np.zeros(n, dtype=np.int64), np.zeros(indices.shape[0], dtype=np.int64))
     R = (drho, au, aw, ast_x, ast_z, q, pw, np.zeros(n))
     every = np.ones(n, dtype=np.int8)  # the surface geometry of the walls too
@@ -373,7 +378,8 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
     S0 = (x, z, u, w, rho, vol, p)
     S1 = (x.copy(), z.copy(), u.copy(), w.copy(), rho.copy(), vol.copy(), p.copy())
     G = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
-         np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n))
+         np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+         np.zeros(n))
     member = np.zeros(n, dtype=np.int8)
     for i in range(n):
         member[i] = 1 if phase[i] == FLUID else 0

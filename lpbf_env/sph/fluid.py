@@ -97,13 +97,14 @@ import numpy as np
 
 from ..config import SURFACE_MODELS, FluidConfig, MaterialConfig
 from . import mean_field
-from .kernels import SUPPORT, wendland_dwdr
+from .kernels import SUPPORT
 from .lattice import (
     ETA2_OVER_H2,
     flat_surface_constant,
     lattice_gradient_constant,
     lattice_laplacian_constant,
 )
+from .mean_field import cohesion_range
 from .surface import (
     NORMAL_THRESHOLD,
     pair_cache,
@@ -376,14 +377,14 @@ def dynamic_density_range(lo, hi, x, z, rho, phase, fp, rd):
 
 @nb.njit(cache=True)
 def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_c, gz_c, nx, nz,
-                reliable, kappa, gtx, gtz, indptr, indices, pair_end, pair_j, pair_f, fp, drho,
-                au, aw, ast_x, ast_z, q, wall_power):
+                reliable, kappa, gtx, gtz, coh_x, coh_z, indptr, pair_end, pair_j, pair_f, fp,
+                drho, au, aw, ast_x, ast_z, q, wall_power):
     """:func:`rates` of the particles ``lo`` to ``hi`` - 1 over their pair cache
     (:func:`.surface.colour_range`: the neighbours within 2h and F = (dW/dr) / r, so
     that grad_i W_ij = F r_ij), with the dynamic densities ``rd`` of
     :func:`dynamic_density_range`; a gather: each particle writes only its own entries.
-    The mean-field cohesion (:mod:`.mean_field`), whose kernel reaches 2H, reads the
-    Verlet list ``indptr``, ``indices`` itself.
+    The mean-field cohesion's pair sums ``coh_x``, ``coh_z`` (:func:`.mean_field.cohesion_range`,
+    whose kernel reaches 2H over the Verlet rows) come from the first pass.
 
     The pair sums carry only what varies with j; the factors common to a particle
     (1 / C_g, 1 / rho_i, the viscosity, the diffusion coefficient) are applied once
@@ -398,8 +399,6 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_
     gx = fp[FP_GX]
     gz = fp[FP_GZ]
     mfa2 = 2.0 * fp[FP_MFA]  # 2a of the mean-field cohesion, m^5 / (kg s^2)
-    mfh = fp[FP_MFH]
-    mf_cut2 = (SUPPORT * mfh) ** 2
     for i in range(lo, hi):
         if phase[i] != FLUID:
             drho[i] = 0.0
@@ -487,24 +486,12 @@ def rates_range(lo, hi, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_
             sx = (-sig * kappa[i] * nx[i] + fp[FP_DSIG] * (gtx[i] - nx[i] * ndt)) * delta * inv_ri
             sz = (-sig * kappa[i] * nz[i] + fp[FP_DSIG] * (gtz[i] - nz[i] * ndt)) * delta * inv_ri
         if mfa2 != 0.0:
-            # 2a sum_j m_j grad_i W_H(r_ij), walls included (adhesion equal to cohesion)
-            cx = 0.0
-            cz = 0.0
-            for m in range(indptr[i], indptr[i + 1]):
-                j = nb.uint64(indices[m])  # unsigned: no wraparound test
-                ex = xi - x[j]
-                ez = zi - z[j]
-                r2 = ex * ex + ez * ez
-                if 0.0 < r2 < mf_cut2:
-                    rr = math.sqrt(r2)
-                    f = mass[j] * wendland_dwdr(rr, mfh) / rr
-                    cx += f * ex
-                    cz += f * ez
+            # 2a sum_j m_j grad_i W_H(r_ij), walls included (adhesion equal to cohesion),
             # x 1/C_g like the pressure gradient: the tension is the small difference of this
             # pull and the background pressure's push, so both take the same normalisation
             # (with the pressure's alone, the Laplace square's pressure comes out 77 % low)
-            sx += mfa2 * gn * cx
-            sz += mfa2 * gn * cz
+            sx += mfa2 * gn * coh_x[i]
+            sz += mfa2 * gn * coh_z[i]
         ast_x[i] = sx
         ast_z[i] = sz
         au[i] = ax + vwx + sx + gx
@@ -529,9 +516,16 @@ def rates(x, z, u, w, rho, p, vol, mass, phase, ug, wg, T, gx_c, gz_c, nx, nz, r
     pair_end, pair_j, pair_f = pair_cache(x, z, vol, indptr, indices, fp[FP_H])
     rd = np.zeros(n)
     dynamic_density_range(0, n, x, z, rho, phase, fp, rd)
+    coh_x = np.zeros(n)
+    coh_z = np.zeros(n)
+    if fp[FP_MFA] != 0.0:
+        fluid = np.zeros(n, dtype=np.int8)
+        for i in range(n):
+            fluid[i] = 1 if phase[i] == FLUID else 0
+        cohesion_range(0, n, fluid, x, z, mass, indptr, indices, fp[FP_MFH], coh_x, coh_z)
     rates_range(0, n, x, z, u, w, rho, rd, p, vol, mass, phase, ug, wg, T, gx_c, gz_c, nx, nz,
-                reliable, kappa, gtx, gtz, indptr, indices, pair_end, pair_j, pair_f, fp, drho,
-                au, aw, ast_x, ast_z, q, wall_power)
+                reliable, kappa, gtx, gtz, coh_x, coh_z, indptr, pair_end, pair_j, pair_f, fp,
+                drho, au, aw, ast_x, ast_z, q, wall_power)
 
 
 @nb.njit(cache=True, inline="always")

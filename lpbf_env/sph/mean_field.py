@@ -39,11 +39,46 @@ from __future__ import annotations
 
 import math
 
+import numba as nb
 import numpy as np
+
+from .kernels import SUPPORT
 
 DEFAULT_RANGE = 2.0
 """H / dx of the cohesion kernel: H = 2 dx (support 4 dx) relaxes the Laplace square
 (docs/thermofluid.md; H = h cancels the background pressure pair by pair)."""
+
+
+@nb.njit(cache=True)
+def cohesion_range(lo, hi, select, x, z, mass, indptr, indices, length, cx, cz):
+    """sum_j m_j grad_i W_H(r_ij) (kg/m^4 per metre out of plane) of the particles ``lo``
+    to ``hi`` - 1 with ``select`` set, into ``cx``, ``cz``: the attraction's sum before its
+    strength 2a (:func:`.fluid.rates_range` applies that). Over the Verlet rows (every
+    metal neighbour within 2H = 2 ``length``, walls included). With the Wendland C2
+    kernel, grad_i W_H = -35 / (4 pi H^4) (1 - r / 2H)^3 r_ij, so each pair costs one
+    square root and no division; a gather (each particle writes its own entries)."""
+    cut2 = (SUPPORT * length) ** 2
+    inv2 = 0.5 / length
+    coef = 35.0 / (4.0 * math.pi * length ** 4)  # grad_i W_H = -coef a^3 r_ij, a = 1 - r/2H
+    for i in range(lo, hi):
+        if select[i] == 0:
+            continue
+        xi = x[i]
+        zi = z[i]
+        sx = 0.0
+        sz = 0.0
+        for m in range(indptr[i], indptr[i + 1]):
+            j = nb.uint64(indices[m])  # unsigned: no wraparound test
+            ex = xi - x[j]
+            ez = zi - z[j]
+            r2 = ex * ex + ez * ez
+            if 0.0 < r2 < cut2:
+                a = 1.0 - math.sqrt(r2) * inv2
+                f = mass[j] * a * a * a
+                sx += f * ex
+                sz += f * ez
+        cx[i] = -coef * sx
+        cz[i] = -coef * sz
 
 
 def strength(sigma: float, rho0: float, length: float) -> float:

@@ -80,17 +80,32 @@ class MovingParticleSet(ParticleSet):
         self.vol = np.concatenate([self.vol, np.asarray(mass, dtype=np.float64) / density])
         self._grow(n)
 
-    def _order(self) -> np.ndarray:
+    def _order(self, changed: np.ndarray | None = None) -> np.ndarray:
+        """The order (new label -> old label) that sorts the particles by (column, z),
+        after re-binning them. ``changed`` (labels): the only particles that moved since
+        the last sort; the particles of the columns they left or entered then form one
+        block of labels (the columns are contiguous), and only that block is sorted:
+        the stable sort of the block is the whole set's, since everything outside it is
+        in order and stays where it is."""
+        old_ix = self.ix
         # the cell a particle lies in; columns outside the track are clipped onto its
         # end columns (the melt may flow a little past the substrate's ends)
         self.ix = np.clip(np.floor(self.x / self.dx), 0, self.n_columns - 1).astype(np.int32)
         self.iz = np.floor((self.z - self.z0) / self.dx).astype(np.int32)
-        return np.lexsort((self.z, self.ix))
+        if changed is None or self.col_ptr.size != self.n_columns + 1 or not changed.size:
+            return np.lexsort((self.z, self.ix))
+        cols = np.concatenate([old_ix[changed], self.ix[changed]])
+        lo, hi = int(self.col_ptr[cols.min()]), int(self.col_ptr[cols.max() + 1])
+        order = np.arange(self.n)
+        order[lo:hi] = lo + np.lexsort((self.z[lo:hi], self.ix[lo:hi]))
+        return order
 
-    def _sort(self, derived: tuple[str, ...] = ()) -> np.ndarray:
+    def _sort(self, derived: tuple[str, ...] = (),
+              changed: np.ndarray | None = None) -> np.ndarray:
         """Bin and sort by (column, z) the particles' state and the ``derived``
-        per-particle arrays; returns the order (new label -> old label)."""
-        order = self._order()
+        per-particle arrays; returns the order (new label -> old label). ``changed``:
+        see :meth:`_order`."""
+        order = self._order(changed)
         # only the labels in [lo, hi] change (after a flow step: the melt's short range)
         moved = np.flatnonzero(order != np.arange(order.size))
         if moved.size == 0:
@@ -123,7 +138,7 @@ class MovingParticleSet(ParticleSet):
         follow the new order. Returns True if it rebuilt everything."""
         mask = np.zeros(self.n, dtype=bool)
         mask[dirty] = True
-        order = self._sort(("T", "k"))
+        order = self._sort(("T", "k"), changed=np.asarray(dirty, dtype=np.int64))
         mask = mask[order]
         self._volumes()
         moved = mask & (self.phase == FLUID)

@@ -99,7 +99,9 @@ class ThermoFluidPlant(ThermalPlant):
     :class:`.thermal_plant.ThermalPlant`.
 
     ``LayerResult.extras`` of every layer holds the flow statistics: flow steps and
-    the steps taken at each binding limit (acoustic, viscous, capillary, force),
+    the steps taken at each binding limit (acoustic, viscous, capillary, force), the
+    particle-steps of the flow set (``flow_particle_steps``) and of its liquid alone
+    (``liquid_particle_steps``, the work that matters: the set's walls cost little),
     thermal steps that ran flow, the peak melt speed (m/s) against c0 / 10, the
     largest and mean share of particles in the flow set, and the flow wall time.
     """
@@ -169,6 +171,7 @@ class ThermoFluidPlant(ThermalPlant):
                        "v_peak_m_s": 0.0, "flow_share_max": 0.0, "flow_share_sum": 0.0,
                        "flow_particles_max": 0, "flow_wall_s": 0.0, "rebuild_wall_s": 0.0,
                        "thermal_substeps": 0, "list_rebuilds": 0, "flow_particle_steps": 0,
+                       "liquid_particle_steps": 0,
                        "density_deviation_max": 0.0}
 
     def _mechanical(self) -> np.ndarray:
@@ -320,6 +323,7 @@ class ThermoFluidPlant(ThermalPlant):
         for name, n in st.steps_by_limit.items():
             s["steps_by_limit"][name] = s["steps_by_limit"].get(name, 0) + n
         fl = st.fluid
+        s["liquid_particle_steps"] += st.steps * int(fl.sum())
         if st.v_max > s["v_peak_m_s"]:
             # what drove the layer's fastest flow call: the work of the surface forces and
             # of the wall pressures over it (J/m), and how much liquid it had

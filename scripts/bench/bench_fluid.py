@@ -7,7 +7,10 @@ flow steps (``flow.run`` with a forced step):
   (the Laplace problem: no walls, no temperature gradient);
 * ``pool`` - a liquid layer of 2n x n particles on three rows of Adami walls with
   side walls, gravity and a Marangoni stress from an imposed dT/dx (the
-  thermocapillary film: every term of the plant's flow step).
+  thermocapillary film: every term of the plant's flow step);
+* ``dambreak`` - PySPH's ``dam_break_2d`` geometry and particle count (5,000 fluid,
+  6,818 with walls; one size), the figure to compare with PySPH's own particle-step
+  rate on that example (docs/benchmarks.md gives PySPH's, measured on this machine).
 
 The baseline, measured in the same process on the same particles and neighbour
 lists, is one call of the thermal fidelity's conduction kernel
@@ -74,6 +77,36 @@ def _pool(n: int):
                      T=fv.film_temperature(x, length, depth, 1e3))
 
 
+def _dam_break(n: int = 0):
+    """PySPH's ``dam_break_2d`` geometry (``pysph/examples/dam_break_2d.py``): a water
+    column 1 m wide and 2 m high in a 4 m x 4 m container, dx = 0.02 m (5,000 fluid
+    particles), three rows of walls below and at both sides (1,818 wall particles),
+    rho0 = 1000 kg/m^3, c0 = 10 sqrt(2 g 2 m); the project's viscous WCSPH (mu from the
+    artificial viscosity alpha = 0.1: mu = rho0 alpha h c0 / 8) without surface tension.
+    ``n`` is ignored (the size is PySPH's)."""
+    import math
+
+    from lpbf_env.sph.flow import FlowState
+    from lpbf_env.sph.fluid import FLUID
+    from lpbf_env.sph.verification import fluid as fv
+
+    dx, rho0, g = 0.02, 1000.0, 9.81
+    h = 1.3 * dx
+    c0 = 10.0 * math.sqrt(2.0 * g * 2.0)
+    params = fv.lab_params(density=rho0, sound_speed=c0, eos_gamma=7.0,
+                           viscosity=rho0 * 0.1 * h * c0 / 8.0, surface_tension=0.0,
+                           dsigma_dT=0.0, gravity=(0.0, -g), carman_kozeny=0.0,
+                           surface_model="csf")
+    x, z, phase = fv.box(200, 100, dx, fluid_cols=50, wall_height=200)
+    fl = phase == FLUID
+    rho = rho0 * (1.0 + rho0 * g * np.clip(2.0 - z, 0, None) / (rho0 * c0 * c0 / 7.0)) ** (1 / 7)
+    return FlowState(x=x, z=z, mass=np.full(x.size, rho0 * dx * dx), phase=phase, dx=dx, h=h,
+                     params=params, rho=np.where(fl, rho, rho0))
+
+
+PROBLEMS = {"square": _square, "pool": _pool, "dambreak": _dam_break}
+
+
 def bench(problem: str, n: int, steps: int) -> dict:
     """Wall time of one flow step and of one conduction call on the same lists."""
     import numba
@@ -82,7 +115,7 @@ def bench(problem: str, n: int, steps: int) -> dict:
     from lpbf_env.sph.flow import PARALLEL_MIN, run
     from lpbf_env.sph.thermal import SOLID, conduction_update, material_array, pair_coefficients
 
-    st = _square(n) if problem == "square" else _pool(n)
+    st = PROBLEMS[problem](n)
     dt = 0.25 * st.h / st.params.sound_speed
     run(st, 2 * dt, dt=dt)  # compile and warm up
     t0 = time.perf_counter()
@@ -116,15 +149,16 @@ def bench(problem: str, n: int, steps: int) -> dict:
 
 
 def _worker(args: argparse.Namespace) -> None:
+    sizes = args.sizes.split(",")
     rows = [bench(p, int(s), args.steps) for p in args.problems.split(",")
-            for s in args.sizes.split(",")]
+            for s in (sizes[:1] if p == "dambreak" else sizes)]  # the dam break has one size
     print(json.dumps(rows))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="20,40,60", help="n of the problems (comma list)")
-    ap.add_argument("--problems", default="square,pool")
+    ap.add_argument("--problems", default="square,pool,dambreak")
     ap.add_argument("--threads", default="1,2", help="NUMBA_NUM_THREADS of each run")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--out", default="runs/bench_fluid.json")

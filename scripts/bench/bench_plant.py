@@ -14,11 +14,14 @@ and states their ratio. Results go to JSON and a printed table.
 
 ``--fidelity thermofluid`` instead prints a 10-layer thermo-fluid brick (rainfall
 powder) at each dx after a one-layer warm-up, and reports per layer the wall
-seconds by phase (powder, scan, cool, measure), within them the flow and the
-re-binning of moved particles, flow steps by binding limit, the largest and mean
-share of particles in the flow set and the flow's particle-steps per second; the
-baseline in the same run is the thermal fidelity's brick with the same powder
-model, and the total is compared with the 5-minute target for 10 layers at 7 um.
+seconds by phase (powder, scan, cool, measure) and within scan and cooling by what
+they did (conduction, flow, re-binning of moved particles, segment measures;
+``LayerResult.timings``), flow steps by binding limit, the largest and mean share of
+particles in the flow set, and the flow phase's particle-steps per second counted over
+the whole flow set and over its liquid alone (the work that matters: most of the set
+is the walls within reach, which cost little); the baseline in the same run is the
+thermal fidelity's brick with the same powder model, and the total is compared with
+the 100 s target for 10 layers at 7 um.
 
 The powder phase is measured for each powder model (``--powder packing,rainfall``):
 the wall and CPU seconds to build the powder of the first ``--powder-layers``
@@ -109,9 +112,12 @@ def bench_thermofluid(dx: float, n_layers: int, power: float) -> dict:
                 row.update({k: ex[k] for k in (
                     "flow_wall_s", "rebuild_wall_s", "flow_steps", "steps_by_limit",
                     "thermal_steps_with_flow", "flow_share_max", "flow_share_mean",
-                    "flow_particles_max", "v_peak_m_s", "flow_particle_steps")})
+                    "flow_particles_max", "v_peak_m_s", "flow_particle_steps",
+                    "liquid_particle_steps")})
                 row["flow_particle_steps_per_s"] = (ex["flow_particle_steps"]
                                                     / max(ex["flow_wall_s"], 1e-12))
+                row["liquid_particle_steps_per_s"] = (ex["liquid_particle_steps"]
+                                                      / max(ex["flow_wall_s"], 1e-12))
             layers.append(row)
         out[fidelity] = {"wall_s": wall, "layers": layers}
     out["ratio"] = out["thermofluid"]["wall_s"] / out["thermal"]["wall_s"]
@@ -121,20 +127,27 @@ def bench_thermofluid(dx: float, n_layers: int, power: float) -> dict:
 def print_thermofluid(res: dict, n_layers: int) -> None:
     tf, th = res["thermofluid"], res["thermal"]
     print(f"\nthermo-fluid brick, dx = {res['dx_um']:.0f} um, {n_layers} layers: "
-          f"{tf['wall_s']:.1f} s (target 300 s for 10 layers at 7 um); thermal brick, same "
+          f"{tf['wall_s']:.1f} s (target 100 s for 10 layers at 7 um); thermal brick, same "
           f"powder: {th['wall_s']:.1f} s; ratio {res['ratio']:.1f}")
-    print(f"{'layer':>5} {'powder':>7} {'scan':>6} {'cool':>6} {'measure':>7} {'flow':>6} "
-          f"{'rebin':>6} {'flow steps':>10} {'binding':>9} {'share max':>9} {'share mean':>10} "
-          f"{'M p-steps/s':>11} {'v peak':>6}")
+    print("| layer | powder s | scan s | cool s | measure s | conduction s | flow s | "
+          "re-binning s | segment measures s | flow steps | steps by limit | "
+          "flow set max / mean share | M set particle-steps/s | M liquid particle-steps/s | "
+          "peak speed m/s |")
+    print("| ---: " * 15 + "|")
     for la in tf["layers"]:
         tm = la["timings_s"]
-        lim = max(la["steps_by_limit"], key=la["steps_by_limit"].get) \
-            if la["steps_by_limit"] else "-"
-        print(f"{la['layer'] + 1:5d} {tm['powder']:7.2f} {tm['scan']:6.2f} {tm['cool']:6.2f} "
-              f"{tm['measure']:7.4f} {la['flow_wall_s']:6.2f} {la['rebuild_wall_s']:6.2f} "
-              f"{la['flow_steps']:10d} {lim:>9} {la['flow_share_max']:9.3f} "
-              f"{la['flow_share_mean']:10.3f} {la['flow_particle_steps_per_s'] / 1e6:11.2f} "
-              f"{la['v_peak_m_s']:6.2f}")
+        limits = ", ".join(f"{k} {v}" for k, v in sorted(la["steps_by_limit"].items())) or "-"
+        print(f"| {la['layer'] + 1} | {tm['powder']:.2f} | {tm['scan']:.2f} | {tm['cool']:.2f} | "
+              f"{tm['measure']:.4f} | {tm['conduction']:.2f} | {tm['flow']:.2f} | "
+              f"{tm['rebinning']:.2f} | {tm['segment_measures']:.3f} | {la['flow_steps']} | "
+              f"{limits} | {la['flow_share_max']:.3f} / {la['flow_share_mean']:.3f} | "
+              f"{la['flow_particle_steps_per_s'] / 1e6:.2f} | "
+              f"{la['liquid_particle_steps_per_s'] / 1e6:.2f} | {la['v_peak_m_s']:.2f} |")
+    tot = {k: sum(la["timings_s"][k] for la in tf["layers"])
+           for k in ("powder", "scan", "cool", "measure", "conduction", "flow", "rebinning",
+                     "segment_measures")}
+    print("time by phase over the print (s): " + ", ".join(f"{k} {v:.1f}"
+                                                          for k, v in tot.items()))
 
 
 def bench_powder(dx: float, model: str, n_layers: int, power: float) -> dict:
