@@ -69,7 +69,8 @@ def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx
     """Advance ``n_steps`` steps of ``dt`` (s) at constant absorbed ``line_power`` (W/m).
 
     ``trace`` (n, 5) receives rows (t s, depth cells, length cells, peak T K, beam x m)
-    every ``trace_stride`` global steps from row ``trace_pos``; ``energy``
+    every ``trace_stride`` global steps from row ``trace_pos``; on return T, k and kind
+    are those of the final H (the next step's properties); ``energy``
     (:data:`N_ENERGY`,) accumulates laser input, surface losses and base-plate outflow (J/m; entries
     :data:`E_LASER`, :data:`E_LOSSES`, :data:`E_BASE_PLATE`).
     Returns (status, particle, global step at failure, new trace_pos).

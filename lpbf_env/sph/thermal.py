@@ -133,6 +133,13 @@ def update_properties(H, kind, m, T, k):
 
 
 @nb.njit(cache=True)
+def update_properties_at(idx, H, kind, m, T, k):
+    """:func:`update_properties` of the particles ``idx`` only."""
+    for q in range(idx.shape[0]):
+        _properties(idx[q], H, kind, m, T, k, kind)
+
+
+@nb.njit(cache=True)
 def update_properties_range(lo, hi, H, kind, m, T, k, kind_out):
     """:func:`update_properties` of the particles ``lo`` to ``hi`` - 1, reading the kinds
     from ``kind`` and writing them to ``kind_out``."""

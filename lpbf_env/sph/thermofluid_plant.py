@@ -74,7 +74,7 @@ from .thermal import (
     MAT_HS,
     POWDER,
     enthalpy,
-    update_properties,
+    update_properties_at,
 )
 from .thermal_plant import ThermalPlant
 
@@ -298,7 +298,10 @@ class ThermoFluidPlant(ThermalPlant):
         d, _ = cKDTree(np.column_stack([xl, zl])).query(
             np.column_stack([parts.x[cand], parts.z[cand]]), distance_upper_bound=reach)
         idx = cand[d <= reach]
-        update_properties(parts.H, parts.kind, mat, parts.T, parts.k)
+        # T and k are those of the thermal step's final H (the integrator leaves them so),
+        # except where the stopped particles' kinetic energy went into H
+        if stopped.any():
+            update_properties_at(s_idx, parts.H, parts.kind, mat, parts.T, parts.k)
         p = self.cfg.process
         pad = 20.0 * parts.dx
         st = FlowState(
