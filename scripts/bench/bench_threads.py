@@ -15,7 +15,9 @@ the best wall seconds of ``--repeats`` prints on 1 thread, 2 threads and ``threa
 unless ``--layer`` names one (``omp``, ``workqueue``, ``tbb``).
 
 Workloads: ``thermal`` (thermal fidelity, dx = 7 um, packing powder),
-``thermofluid`` (dx = 10 um, rainfall powder), both in the env's own plant.
+``thermofluid`` (dx = 10 um, rainfall powder), both in the env's own plant, and
+``flowstep``: the flow kernel alone on 1,600 particles (400 steps of a relaxing liquid
+square, the policy asked every 20 steps as the plant asks it).
 """
 
 from __future__ import annotations
@@ -46,9 +48,44 @@ def _spin(cpu: int) -> None:
         x += 1
 
 
+def flow_worker(threads: str, repeats: int) -> dict:
+    """The flow kernel alone: a 40 x 40 liquid square (1,600 particles, the threaded path)
+    relaxing under surface tension, 400 steps in calls of 20, the policy asked before
+    each call as the plant does; the best of ``repeats``."""
+    import numpy as np
+
+    from lpbf_env.sph.flow import FlowState, run
+    from lpbf_env.sph.fluid import FLUID
+    from lpbf_env.sph.verification import fluid as fv
+    from lpbf_env.threads import ThreadPolicy
+
+    policy = ThreadPolicy(threads if threads == "auto" else int(threads))
+    n, dx = 40, 1.0 / 40
+    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    params = fv.lab_params(density=1.0, sound_speed=30.0 * 1.33, viscosity=0.19,
+                           surface_tension=1.0, dsigma_dT=0.0, gravity=(0.0, 0.0),
+                           carman_kozeny=0.0, surface_model="csf")
+    best, used = float("inf"), []
+    for r in range(repeats + 1):  # the first run loads the kernels
+        st = FlowState(x=(i.ravel() + 0.5) * dx, z=(k.ravel() + 0.5) * dx,
+                       mass=np.full(n * n, dx * dx), phase=np.full(n * n, FLUID, dtype=np.int8),
+                       dx=dx, h=1.3 * dx, params=params)
+        step = 0.25 * st.h / params.sound_speed
+        w0 = time.perf_counter()
+        for _ in range(20):
+            used.append(policy.apply())
+            run(st, 20 * step, dt=step, chunk=20)
+        if r:
+            best = min(best, time.perf_counter() - w0)
+    return {"wall_s": best, "cpu_s": None, "threads_used": sorted(set(used)),
+            "policy": policy.describe()}
+
+
 def worker(workload: str, threads: str, layers: int, repeats: int) -> dict:
     """Run one case in this process (the best of ``repeats`` timed prints of ``layers``
     layers, each from a fresh reset); returns its measurements."""
+    if workload == "flowstep":
+        return flow_worker(threads, repeats)
     import numpy as np
 
     from lpbf_env.config import make_config
@@ -86,7 +123,7 @@ def run_case(workload: str, threads: str, layers: int, repeats: int, layer: str 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--workloads", default="thermal,thermofluid")
+    ap.add_argument("--workloads", default="thermal,thermofluid,flowstep")
     ap.add_argument("--layers", type=int, default=2)
     ap.add_argument("--threads", default="1,2,auto")
     ap.add_argument("--layer", default=None, help="NUMBA_THREADING_LAYER (default: Numba's)")
@@ -119,7 +156,7 @@ def main() -> None:
                 r.update(workload=wl, load=load, threads=th)
                 results["cases"].append(r)
                 print(f"{wl:12s} {load:5s} threads={th:5s} wall {r['wall_s']:7.2f} s  "
-                      f"cpu {r['cpu_s']:7.2f} s  used {r['threads_used']}", flush=True)
+                      f"cpu {r['cpu_s'] or float('nan'):7.2f} s  used {r['threads_used']}", flush=True)
     by = {(c["workload"], c["load"], c["threads"]): c["wall_s"] for c in results["cases"]}
     ratios = {}
     print("\n| workload | load | 1 thread s | 2 threads s | auto s | 2 / 1 | auto / 1 | auto / 2 |")
