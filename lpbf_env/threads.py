@@ -14,8 +14,9 @@ many cores the rest of the machine used since its last measurement, and sets Num
 thread count to the cores left free (at least one, at most the cores this process may
 run on and Numba's pool). The plant asks it before each layer and each scan segment, so
 a job that starts or stops beside a print is followed within a segment (tens of
-milliseconds). Where ``/proc/stat`` is missing (not Linux) the policy uses every core
-Numba has.
+milliseconds). It starts on one thread until its first measurement (50 ms). Where
+``/proc/stat`` is missing (not Linux) it uses the one-minute load average less its own
+threads instead, once a second.
 
 ``threads`` (the env's and the plant's argument):
 
@@ -113,8 +114,9 @@ class ThreadPolicy:
         self.threads = threads
         self.pool = int(numba.config.NUMBA_NUM_THREADS)
         self.cores = min(usable_cores(), self.pool, _process_cap or self.pool)
-        self.current = (min(threads, self.pool) if isinstance(threads, int)
-                        else 1 if in_worker_process() else self.cores)
+        # "auto" starts on one thread until its first measurement (MIN_INTERVAL later): a
+        # guess of every core would stall each barrier for that long on a busy machine
+        self.current = min(threads, self.pool) if isinstance(threads, int) else 1
         self.others = 0.0  # cores other processes used over the last interval
         self.decisions = 0
         self._sample = self._measure() if self._measured else None
@@ -133,8 +135,10 @@ class ThreadPolicy:
 
     def decide(self) -> int:
         """Measure (if due) and return the thread count to use now."""
-        if not self._measured or self._sample is None:
+        if not self._measured:
             return self.current
+        if self._sample is None:
+            return self._from_load_average()
         if time.perf_counter() - self._sample[0] < MIN_INTERVAL:
             return self.current  # cheap enough to ask before every kernel call
         now = self._measure()
@@ -149,10 +153,29 @@ class ThreadPolicy:
         own = now[3] - own0
         self.others = max(0.0, (busy - own) / span) if span > 0 else 0.0
         self._sample = now
-        keep = self.cores - max(0, math.ceil(self.others - BUSY_MARGIN))
-        self.current = max(1, min(self.cores, keep))
+        self.current = self._keep()
         self.decisions += 1
         return self.current
+
+    def _from_load_average(self) -> int:
+        # without /proc/stat: the one-minute load average less this process's threads (a
+        # slower, coarser measure of the same thing)
+        now = time.perf_counter()
+        if now - getattr(self, "_load_t", -1e9) < 1.0:
+            return self.current
+        self._load_t = now
+        try:
+            load = os.getloadavg()[0]
+        except (AttributeError, OSError):
+            return self.current
+        self.others = max(0.0, load - self.current)
+        self.current = self._keep()
+        self.decisions += 1
+        return self.current
+
+    def _keep(self) -> int:
+        keep = self.cores - max(0, math.ceil(self.others - BUSY_MARGIN))
+        return max(1, min(self.cores, keep))
 
     def apply(self) -> int:
         """:meth:`decide`, and set Numba's thread count of the calling thread to it."""

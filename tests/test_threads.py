@@ -65,18 +65,26 @@ def test_auto_follows_a_load_that_starts_and_stops(monkeypatch):
 
 
 def test_auto_keeps_its_decision_between_close_measurements(monkeypatch):
-    machine = _FakeMachine(monkeypatch, 1.0)
+    machine = _FakeMachine(monkeypatch, 0.0)
     policy = th.ThreadPolicy("auto")
-    machine.advance(0.01)  # shorter than MIN_INTERVAL: no new measurement
-    assert policy.decide() == 2 and policy.decisions == 0
+    machine.advance(0.01)  # shorter than MIN_INTERVAL: no measurement yet, one thread
+    assert policy.decide() == 1 and policy.decisions == 0
     machine.advance(0.1)
-    assert policy.decide() == 1 and policy.decisions == 1
+    assert policy.decide() == 2 and policy.decisions == 1
+    machine.others = 1.0
+    machine.advance(0.01)
+    assert policy.decide() == 2 and policy.decisions == 1
+    machine.advance(0.1)
+    assert policy.decide() == 1 and policy.decisions == 2
 
 
-def test_without_proc_stat_auto_uses_every_core(monkeypatch):
+@pytest.mark.parametrize("load, expected", [(0.2, 2), (2.0, 1)])
+def test_without_proc_stat_auto_reads_the_load_average(monkeypatch, load, expected):
+    _FakeMachine(monkeypatch, 0.0)
     monkeypatch.setattr(th, "_machine_busy", lambda: None)
+    monkeypatch.setattr(th.os, "getloadavg", lambda: (load, load, load))
     policy = th.ThreadPolicy("auto")
-    assert policy.decide() == policy.cores
+    assert policy.decide() == expected
 
 
 def test_a_fixed_count_is_capped_by_the_pool():

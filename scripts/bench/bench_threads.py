@@ -16,7 +16,7 @@ unless ``--layer`` names one (``omp``, ``workqueue``, ``tbb``).
 
 Workloads: ``thermal`` (thermal fidelity, dx = 7 um, packing powder),
 ``thermofluid`` (dx = 10 um, rainfall powder), both in the env's own plant, and
-``flowstep``: the flow kernel alone on 1,600 particles (400 steps of a relaxing liquid
+``flowstep``: the flow kernel alone on 1,600 particles (1,000 steps of a relaxing liquid
 square, the policy asked every 20 steps as the plant asks it).
 """
 
@@ -50,7 +50,7 @@ def _spin(cpu: int) -> None:
 
 def flow_worker(threads: str, repeats: int) -> dict:
     """The flow kernel alone: a 40 x 40 liquid square (1,600 particles, the threaded path)
-    relaxing under surface tension, 400 steps in calls of 20, the policy asked before
+    relaxing under surface tension, 1,000 steps in calls of 20, the policy asked before
     each call as the plant does; the best of ``repeats``."""
     import numpy as np
 
@@ -72,7 +72,7 @@ def flow_worker(threads: str, repeats: int) -> dict:
                        dx=dx, h=1.3 * dx, params=params)
         step = 0.25 * st.h / params.sound_speed
         w0 = time.perf_counter()
-        for _ in range(20):
+        for _ in range(50):
             used.append(policy.apply())
             run(st, 20 * step, dt=step, chunk=20)
         if r:
@@ -128,7 +128,7 @@ def main() -> None:
     ap.add_argument("--threads", default="1,2,auto")
     ap.add_argument("--layer", default=None, help="NUMBA_THREADING_LAYER (default: Numba's)")
     ap.add_argument("--out", default="runs/bench_threads.json")
-    ap.add_argument("--repeats", type=int, default=3, help="timed prints per case (best kept)")
+    ap.add_argument("--repeats", type=int, default=5, help="timed prints per case (best kept)")
     ap.add_argument("--worker", nargs=4, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.worker:
