@@ -8,7 +8,7 @@ attracts through the energy
 W_H the Wendland C2 kernel of :mod:`.kernels` with its own length H (support 2H),
 so the fluid particle i is accelerated by
 
-    a_i = 2 a sum_j m_j grad_i W_H(r_ij)          (computed in :func:`.fluid.rates_range`)
+    a_i = 2 a sum_j m_j grad_i W_H(r_ij)   (the sum: :func:`cohesion_range`)
 
 (grad_i W points from i towards j). The pairs are equal and opposite, so a free
 drop keeps its momentum, and the force derives from a potential, so its work is

@@ -156,7 +156,8 @@ def main() -> None:
                 r.update(workload=wl, load=load, threads=th)
                 results["cases"].append(r)
                 print(f"{wl:12s} {load:5s} threads={th:5s} wall {r['wall_s']:7.2f} s  "
-                      f"cpu {r['cpu_s'] or float('nan'):7.2f} s  used {r['threads_used']}", flush=True)
+                      f"cpu {r['cpu_s'] or float('nan'):7.2f} s  used {r['threads_used']}",
+                      flush=True)
     by = {(c["workload"], c["load"], c["threads"]): c["wall_s"] for c in results["cases"]}
     ratios = {}
     print("\n| workload | load | 1 thread s | 2 threads s | auto s | 2 / 1 | auto / 1 | auto / 2 |")
