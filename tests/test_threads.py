@@ -33,6 +33,7 @@ class _FakeMachine:
         monkeypatch.setattr(th.os, "cpu_count", lambda: 2)
         monkeypatch.setattr(th, "usable_cores", lambda: 2)
         monkeypatch.setattr(th.numba.config, "NUMBA_NUM_THREADS", 2)
+        monkeypatch.setattr(th, "_process_cap", None)  # whatever an earlier test set
 
     def advance(self, dt: float = 0.2) -> None:
         self.t += dt
@@ -131,11 +132,9 @@ def test_layer_timings_break_scan_and_cooling_down():
 
 def test_a_process_cap_holds_auto_to_it(monkeypatch):
     _FakeMachine(monkeypatch, 0.0)
-    try:
-        th.set_process_cap(1)
-        assert th.ThreadPolicy("auto").decide() == 1
-    finally:
-        th.set_process_cap(None)
+    th.set_process_cap(1)  # undone by monkeypatch (the fake machine's _process_cap)
+    assert th.ThreadPolicy("auto").decide() == 1
+    th.set_process_cap(None)
     assert th.ThreadPolicy("auto").cores == 2
     with pytest.raises(ValueError):
         th.set_process_cap(0)
