@@ -75,6 +75,8 @@ def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx
     :data:`E_LASER`, :data:`E_LOSSES`, :data:`E_BASE_PLATE`).
     Returns (status, particle, global step at failure, new trace_pos).
     """
+    if n_steps <= 0:
+        return OK, -1, step0, trace_pos
     # this step's properties (Ta, ka, kinda) and the next step's (Tb, kb, kindb): the
     # caller's arrays and a scratch set, swapped after every step
     Ta, ka, kinda = T, k, kind

@@ -92,7 +92,8 @@ class MovingParticleSet(ParticleSet):
         # end columns (the melt may flow a little past the substrate's ends)
         self.ix = np.clip(np.floor(self.x / self.dx), 0, self.n_columns - 1).astype(np.int32)
         self.iz = np.floor((self.z - self.z0) / self.dx).astype(np.int32)
-        if changed is None or self.col_ptr.size != self.n_columns + 1 or not changed.size:
+        if (changed is None or self.col_ptr.size != self.n_columns + 1 or not changed.size
+                or not np.all(np.isfinite(self.x[changed]))):
             return np.lexsort((self.z, self.ix))
         cols = np.concatenate([old_ix[changed], self.ix[changed]])
         lo, hi = int(self.col_ptr[cols.min()]), int(self.col_ptr[cols.max() + 1])
