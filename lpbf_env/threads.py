@@ -119,6 +119,7 @@ class ThreadPolicy:
         self.current = min(threads, self.pool) if isinstance(threads, int) else 1
         self.others = 0.0  # cores other processes used over the last interval
         self.decisions = 0
+        self._load_t = -math.inf  # when the load-average fallback last read
         self._sample = self._measure() if self._measured else None
 
     @property
@@ -161,7 +162,7 @@ class ThreadPolicy:
         # without /proc/stat: the one-minute load average less this process's threads (a
         # slower, coarser measure of the same thing)
         now = time.perf_counter()
-        if now - getattr(self, "_load_t", -1e9) < 1.0:
+        if now - self._load_t < 1.0:
             return self.current
         self._load_t = now
         try:

@@ -341,8 +341,9 @@ class ThermoFluidPlant(ThermalPlant):
         s["flow_share_max"] = max(s["flow_share_max"], share)
         s["flow_share_sum"] += share
         s["flow_particles_max"] = max(s["flow_particles_max"], int(idx.size))
-        s["flow_wall_s"] += time.perf_counter() - t_wall
-        self._clock["flow"] += time.perf_counter() - t_wall
+        elapsed = time.perf_counter() - t_wall
+        s["flow_wall_s"] += elapsed
+        self._clock["flow"] += elapsed
         self._rebin(np.union1d(idx, resized))
 
     def _rebin(self, dirty: np.ndarray) -> None:
@@ -351,8 +352,9 @@ class ThermoFluidPlant(ThermalPlant):
         t0 = time.perf_counter()
         self._stats["list_rebuilds"] += int(self.particles.refresh(dirty))
         self._conduction_limit = self._stability_limit()
-        self._stats["rebuild_wall_s"] += time.perf_counter() - t0
-        self._clock["rebinning"] += time.perf_counter() - t0
+        elapsed = time.perf_counter() - t0
+        self._stats["rebuild_wall_s"] += elapsed
+        self._clock["rebinning"] += elapsed
 
     def _update_dt(self) -> None:
         super()._update_dt()

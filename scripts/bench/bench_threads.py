@@ -51,26 +51,16 @@ def _spin(cpu: int) -> None:
 def flow_worker(threads: str, repeats: int) -> dict:
     """The flow kernel alone: a 40 x 40 liquid square (1,600 particles, the threaded path)
     relaxing under surface tension, 1,000 steps in calls of 20, the policy asked before
-    each call as the plant does; the best of ``repeats``."""
-    import numpy as np
-
-    from lpbf_env.sph.flow import FlowState, run
-    from lpbf_env.sph.fluid import FLUID
+    each call as the plant does (verification.fluid.square_patch); the best of ``repeats``."""
+    from lpbf_env.sph.flow import run
     from lpbf_env.sph.verification import fluid as fv
     from lpbf_env.threads import ThreadPolicy
 
     policy = ThreadPolicy(threads if threads == "auto" else int(threads))
-    n, dx = 40, 1.0 / 40
-    i, k = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-    params = fv.lab_params(density=1.0, sound_speed=30.0 * 1.33, viscosity=0.19,
-                           surface_tension=1.0, dsigma_dT=0.0, gravity=(0.0, 0.0),
-                           carman_kozeny=0.0, surface_model="csf")
     best, used = float("inf"), []
     for r in range(repeats + 1):  # the first run loads the kernels
-        st = FlowState(x=(i.ravel() + 0.5) * dx, z=(k.ravel() + 0.5) * dx,
-                       mass=np.full(n * n, dx * dx), phase=np.full(n * n, FLUID, dtype=np.int8),
-                       dx=dx, h=1.3 * dx, params=params)
-        step = 0.25 * st.h / params.sound_speed
+        st = fv.square_patch(n=40)[0]
+        step = 0.25 * st.h / st.params.sound_speed
         w0 = time.perf_counter()
         for _ in range(50):
             used.append(policy.apply())
