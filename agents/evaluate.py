@@ -23,8 +23,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agents import protocol
+from agents.lpv.shipped import SHIPPED_DIR
 from agents.metrics import layer_depth_error, solve_time_stats, tracking_metrics
-from agents.mpc import DEFAULT_MODEL_PATH, SOLVERS, LPVMPCAgent
+from agents.model_agent import DEFAULT_MODEL_PATH, ESTIMATORS, ModelAgent, ModelMismatchWarning
+from agents.mpc import SOLVERS, LPVMPCAgent
+from agents.nominal import NominalAgent
 from agents.open_loop import OpenLoopAgent
 from agents.rl import DEFAULT_POLICY_DIR, RLAgent
 from agents.sweep import one_numba_thread, run_sweep
@@ -57,13 +61,15 @@ def compare(agents: Mapping[str, Any], geometry: str = "brick", seed: int = 0,
 
 # --------------------------------------------------------------------------- agents
 
-_NAMES = ("mpc", "mpc-fast", "mpc-cvxpy", "open-loop", "rl")
-_MPC_OPTIONS = ("disturbance_gain",)
-_SPEC_HELP = ("use mpc[:model], mpc-cvxpy[:model], open-loop[:W] or rl[:policy dir], an MPC "
-              "optionally with ?disturbance_gain=<L>")
+_NAMES = ("mpc", "mpc-fast", "mpc-daqp", "mpc-cvxpy", "mpc-paper", "nominal", "open-loop", "rl")
+_MODEL_NAMES = ("mpc", "mpc-fast", "mpc-daqp", "mpc-cvxpy", "mpc-paper", "nominal")
+_OPTIONS = {"estimator": ESTIMATORS}
+_SPEC_HELP = ("use mpc[:model], mpc-daqp[:model], mpc-cvxpy[:model], mpc-paper[:model], "
+              "nominal[:model], open-loop[:W] or rl[:policy dir]; an MPC or nominal agent "
+              "optionally with ?estimator=kalman|off")
 
 
-def _parse_spec(spec: str) -> tuple[str, str, dict[str, float]]:
+def _parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
     """(name, argument, options) of an agent spec ``name[:argument][?key=value,...]``;
     ``ValueError`` naming the spec for an unknown name or option or a bad value."""
     if not isinstance(spec, str):
@@ -79,38 +85,56 @@ def _parse_spec(spec: str) -> tuple[str, str, dict[str, float]]:
             raise ValueError(f"agent spec {spec!r}: {arg!r} is not a power in W") from None
         if not (math.isfinite(w) and w >= 0.0):
             raise ValueError(f"agent spec {spec!r}: power {w} W must be finite and >= 0")
-    options: dict[str, float] = {}
+    options: dict[str, str] = {}
     for item in query.split(",") if sep else []:
         key, eq, value = item.partition("=")
-        if not name.startswith("mpc") or key not in _MPC_OPTIONS or not eq:
+        if name not in _MODEL_NAMES or key not in _OPTIONS or not eq:
             raise ValueError(f"agent spec {spec!r}: option {item!r} is not one of "
-                             f"{list(_MPC_OPTIONS) if name.startswith('mpc') else []}")
-        try:
-            options[key] = float(value)
-        except ValueError:
-            raise ValueError(f"agent spec {spec!r}: option {key}={value!r} is not a "
-                             "number") from None
-        if not 0.0 <= options[key] <= 1.0:
-            raise ValueError(f"agent spec {spec!r}: option {key}={value} must lie in [0, 1]")
+                             f"{list(_OPTIONS) if name in _MODEL_NAMES else []}")
+        if value not in _OPTIONS[key]:
+            raise ValueError(f"agent spec {spec!r}: option {key}={value!r}; choose one of "
+                             f"{list(_OPTIONS[key])}")
+        options[key] = value
+    if name == "mpc-paper" and options.get("estimator", "off") != "off":
+        raise ValueError(f"agent spec {spec!r}: mpc-paper is the MPC without an estimator")
     return name, arg, options
 
 
 def make_agent(spec: str, env: gym.Env | None = None) -> Any:
-    """An agent from a short spec: ``"mpc"`` (the default LPV-MPC: condensed-QP fast path,
-    shipped model), ``"mpc-cvxpy"`` (the same OCP through CVXPY + OSQP), ``"mpc-fast"``
-    (alias of ``"mpc"``), ``"mpc:<model .npz>"``, an MPC spec with
-    ``"?disturbance_gain=<L>"`` (L in [0, 1], 0: no offset-free estimate), ``"open-loop"``
-    or ``"open-loop:<W>"``, ``"rl"`` (the shipped policy) or ``"rl:<policy directory>"``.
+    """An agent from a short spec.
 
-    :param env: the env the agent will print on; an MPC is then built for it
-        (:meth:`LPVMPCAgent.from_env`: N, bounds, target depth, weights, layer thickness
-        and masks of its configuration), else with the constructor's defaults.
+    - ``"mpc"`` (alias ``"mpc-fast"``): the default LPV-MPC, the compiled condensed-QP
+      path with the Kalman bias estimate (:mod:`agents.estimation`);
+      ``"mpc-daqp"``/``"mpc-cvxpy"``: the same controller through DAQP or CVXPY + OSQP;
+      ``"mpc-paper"``: the paper's controller, no estimator;
+    - ``"nominal"``: the model's steady-state power at theta, constant over the layer,
+      with the same estimate (:class:`agents.nominal.NominalAgent`);
+    - each of these with ``":<model .npz>"`` and ``"?estimator=kalman|off"``;
+    - ``"open-loop"`` or ``"open-loop:<W>"`` (125 W by default);
+    - ``"rl"`` (the shipped policy) or ``"rl:<policy directory>"``.
+
+    :param env: the env the agent will print on. A model-based agent is then built for
+        it (``from_env``: N, bounds, target depth, weights, layer thickness, masks, and
+        the shipped model of its plant unless the spec names one); without an env, with
+        the constructor's defaults.
     """
     name, arg, options = _parse_spec(spec)
-    if name.startswith("mpc"):
-        kw = {"model": arg or None, "solver": "cvxpy" if name == "mpc-cvxpy" else "fast",
-              **options}
-        return LPVMPCAgent.from_env(env, **kw) if env is not None else LPVMPCAgent(**kw)
+    if name in _MODEL_NAMES:
+        kw: dict[str, Any] = {"model": arg or None, **options}
+        if name == "nominal":
+            cls: Any = NominalAgent
+        else:
+            cls = LPVMPCAgent
+            kw["solver"] = {"mpc-daqp": "daqp", "mpc-cvxpy": "cvxpy"}.get(name, "fast")
+            if name == "mpc-paper":
+                kw["estimator"] = "off"
+        if env is None:
+            return cls(**kw)
+        with warnings.catch_warnings():
+            # a deliberate mismatch (an explicit model, a changed process) is recorded
+            # in agent.mismatches and in the print's result
+            warnings.simplefilter("ignore", ModelMismatchWarning)
+            return cls.from_env(env, **kw)
     if name == "open-loop":
         return OpenLoopAgent(float(arg) if arg else 125.0)
     return RLAgent(arg or None, trusted=False)  # pickle-free files only, never model.zip
@@ -122,6 +146,10 @@ class _TimedAgent:
     def __init__(self, agent: Any):
         self.agent = agent
         self.times: list[float] = []
+
+    def reset(self) -> None:
+        if callable(getattr(self.agent, "reset", None)):
+            self.agent.reset()
 
     def act(self, observation, info):
         t0 = time.perf_counter()
@@ -139,8 +167,8 @@ hence a new agent, not the one built before. An MPC is built for each print's en
 def _agent_for(spec: str, digest: str | None, env: gym.Env) -> Any:
     """The agent of ``spec`` for a print on ``env``, reset (``digest``: the
     :func:`agent_digest` of ``spec``, computed if None and needed)."""
-    if spec.startswith("mpc"):
-        return make_agent(spec, env)
+    if _parse_spec(spec)[0] in _MODEL_NAMES:
+        return make_agent(spec, env)  # built for the print's env (its plant's model)
     digest = agent_digest(spec) if digest is None else digest
     if (spec, digest) not in _AGENT_CACHE:
         _AGENT_CACHE[(spec, digest)] = make_agent(spec)
@@ -187,6 +215,8 @@ def episode_result(rec: EpisodeRecord, agent: Any, act_times: Sequence[float], p
         "env_kwargs": dict(env_kwargs), "seed": int(seed),
         "target_depth_m": process.target_depth,
         "layer_mean_depth_m": rec.layer_mean("depth").tolist(),
+        "depth_m": rec.stack("depth").reshape(rec.n_layers, process.n_controls).tolist(),
+        "power_W": power.tolist(),
         "layer_error_m": layer_depth_error(rec, process.target_depth).tolist(),
         "layer_mean_power_W": rec.layer_mean("power").tolist(),
         "energy_per_layer_J": (power.sum(axis=1) * process.segment_time).tolist(),
@@ -200,6 +230,14 @@ def episode_result(rec: EpisodeRecord, agent: Any, act_times: Sequence[float], p
     }
     if rec.infos and all("depth_box" in i for i in rec.infos):
         out["layer_mean_depth_box_m"] = rec.layer_mean("depth_box").tolist()
+    if isinstance(agent, ModelAgent):
+        out["model"] = {"theta_range_K": [float(t) for t in agent.model.theta_range],
+                        "estimator": agent.estimator,
+                        "plant_version": agent.model.metadata.get("plant_version"),
+                        "mismatches": [[f, a, b] for f, a, b in agent.mismatches],
+                        "disturbance_m": [h["disturbance"] for h in agent.history],
+                        "clamped_layers": [i for i, h in enumerate(agent.history)
+                                           if h["clamped"]]}
     if isinstance(agent, LPVMPCAgent):
         hist = agent.history
         out["mpc"] = {"fallbacks": [h["fallback"] for h in hist],
@@ -214,36 +252,57 @@ def episode_result(rec: EpisodeRecord, agent: Any, act_times: Sequence[float], p
 # --------------------------------------------------------------------------- one part
 
 
+DEMO_AGENTS = {"LPV-MPC": "mpc", "nominal": "nominal", "open loop 125 W": "open-loop:125",
+               "RL (shipped)": "rl"}
+"""The arms of :func:`closed_loop_study`: the default MPC, its ablation without shaping,
+the paper's open-loop reference and the shipped policy."""
+
+
 def closed_loop_study(geometry: str, dx: float, fidelity: str, solver: str, model: str | None,
                       seed: int, n_layers: int, target_depth: float, out: Path,
-                      progress: bool = True) -> dict:
-    """LPV-MPC against open loop 125 W on the same part and seed (two :func:`run_print`
-    calls); figures, traces and ``summary.json`` go to ``out``. Returns the summary
-    (tracking metrics, solve times, fallbacks, clamped layers)."""
+                      progress: bool = True, agents: Mapping[str, str] | None = None,
+                      layers: tuple[int, int] = (3, 10)) -> dict:
+    """The LPV-MPC, the nominal agent, open loop 125 W and the shipped RL policy on the
+    same part, plant and seed (one :func:`run_print` each); figures, traces and
+    ``summary.json`` go to ``out``. Returns the summary: per arm the tracking metrics and
+    the layer-mean and per-segment RMS over ``layers`` (:mod:`agents.protocol`); for
+    the MPC its solve times, fallbacks and clamped layers."""
     if solver not in SOLVERS:
         raise ValueError(f"solver={solver!r}; choose one of {SOLVERS}")
     out.mkdir(parents=True, exist_ok=True)
     env_kwargs = {"dx": dx, "fidelity": fidelity, "n_layers": n_layers,
                   "target_depth": target_depth}
-    specs = {"LPV-MPC": ("mpc-cvxpy" if solver == "cvxpy" else "mpc")
-             + (f":{model}" if model else ""), "open loop 125 W": "open-loop:125"}
+    specs = dict(agents or DEMO_AGENTS)
+    for label, spec in specs.items():
+        name, arg, options = _parse_spec(spec)
+        if name in ("mpc", "mpc-fast") and solver != "fast":
+            name = f"mpc-{solver}"
+        if name in _MODEL_NAMES and not arg and model:
+            arg = str(model)
+        query = ",".join(f"{k}={v}" for k, v in options.items())
+        specs[label] = name + (f":{arg}" if arg else "") + (f"?{query}" if query else "")
     runs = {label: run_print(spec, geometry, env_kwargs, seed, label=label, progress=progress,
-                             stop_on=())
-            for label, spec in specs.items()}
-    mpc = runs["LPV-MPC"][1]
-    summary = {"geometry": geometry, "dx": dx, "fidelity": fidelity, "solver": solver,
-               "seed": seed, "target_depth_m": target_depth,
-               "model": str(model or "shipped"), "model_theta_range_K": list(mpc.model.theta_range)}
-    for label, (rec, *_) in runs.items():
+                             stop_on=()) for label, spec in specs.items()}
+    summary: dict[str, Any] = {
+        "geometry": geometry, "dx": dx, "fidelity": fidelity, "solver": solver,
+        "seed": seed, "target_depth_m": target_depth, "layers": list(layers),
+        "arms": list(specs), "specs": specs}
+    for label, (rec, agent, _, proc) in runs.items():
         summary[label] = tracking_metrics(rec, target_depth)
-        stem = "mpc" if label == "LPV-MPC" else "open_loop"
+        summary[label].update(protocol.print_scores(
+            rec.stack("depth").reshape(rec.n_layers, proc.n_controls),
+            rec.stack("power").reshape(rec.n_layers, proc.n_controls), target_depth, layers))
+        stem = "".join(c if c.isalnum() else "_" for c in label.lower()).strip("_")
         rec.save(out / f"{stem}.npz")
-        plot_time_series(rec, out / f"timeseries_{stem}.png", target_depth)
-    hist = mpc.history[-n_layers:]
-    summary["LPV-MPC"]["solve_time"] = solve_time_stats(hist)
-    summary["LPV-MPC"]["fallbacks"] = [h["fallback"] for h in hist]
-    summary["LPV-MPC"]["clamped_layers"] = [i for i, h in enumerate(hist) if h["clamped"]]
-    summary["LPV-MPC"]["status"] = [h["status"] for h in hist]
+        if isinstance(agent, LPVMPCAgent) or _parse_spec(specs[label])[0] == "open-loop":
+            plot_time_series(rec, out / f"timeseries_{stem}.png", target_depth)
+        if isinstance(agent, LPVMPCAgent):
+            hist = agent.history
+            summary[label]["solve_time"] = solve_time_stats(hist)
+            summary[label]["fallbacks"] = [h["fallback"] for h in hist]
+            summary[label]["clamped_layers"] = [i for i, h in enumerate(hist) if h["clamped"]]
+            summary[label]["status"] = [h["status"] for h in hist]
+            summary[label]["model_theta_range_K"] = list(agent.model.theta_range)
     plot_layer_averages([r[0] for r in runs.values()], out / "layer_averages.png",
                         target_depth)
     with atomic_write(out / "summary.json") as tmp:
@@ -251,25 +310,55 @@ def closed_loop_study(geometry: str, dx: float, fidelity: str, solver: str, mode
     return summary
 
 
-def print_study_table(summary: dict) -> None:
-    """Per-layer table and the headline figures of :func:`closed_loop_study`."""
-    m, o = summary["LPV-MPC"], summary["open loop 125 W"]
+def print_study_table(summary: dict, reference: Mapping[str, Any] | None = None) -> None:
+    """Per-layer table of :func:`closed_loop_study`, each arm's RMS depth errors and a
+    sentence that holds whatever the numbers: which arm was lowest on this seed, and,
+    with ``reference`` (the paired multi-seed evaluation: its floors and comparisons),
+    whether that difference is one the paired seeds resolve."""
+    arms = summary["arms"]
+    lo, hi = summary["layers"]
     print(f"\n{summary['geometry']}, {summary['fidelity']}, dx = {summary['dx'] * 1e6:.0f} um, "
-          f"target {summary['target_depth_m'] * 1e6:.0f} um, solver {summary['solver']}")
-    print(f"{'layer':>5} {'theta K':>8} {'MPC depth':>10} {'MPC power':>10} {'OL depth':>9} "
-          f"{'OL theta':>9}")
-    for i, (d, p) in enumerate(zip(m["layer_mean_depth_um"], m["layer_mean_power_W"],
-                                   strict=True)):
-        print(f"{i + 1:5d} {m['theta_K'][i]:8.0f} {d:10.2f} {p:10.2f} "
-              f"{o['layer_mean_depth_um'][i]:9.2f} {o['theta_K'][i]:9.0f}")
-    st = m["solve_time"]
-    print(f"MPC: max |mean depth error| layers 2-{len(m['theta_K'])} = "
-          f"{m['max_abs_error_after_skip_um']:.2f} um (open loop "
-          f"{o['max_abs_error_after_skip_um']:.2f} um); powers within bounds: "
-          f"{m['power_within_bounds']}; mean power decreasing: {m['mean_power_decreasing']}")
-    print(f"solve time: median {st['median_s'] * 1e3:.3f} ms, p95 {st['p95_s'] * 1e3:.3f} ms, "
-          f"max {st['max_s'] * 1e3:.3f} ms; fallbacks: "
-          f"{sum(f is not None for f in m['fallbacks'])}; clamped layers: {m['clamped_layers']}")
+          f"target {summary['target_depth_m'] * 1e6:.0f} um, seed {summary['seed']}; "
+          "layer-mean depth (um) and power (W)")
+    print(f"{'layer':>5} {'theta K':>8} " + " ".join(f"{a[:14]:>15}" for a in arms))
+    first = summary[arms[0]]
+    for i in range(len(first["theta_K"])):
+        cells = [f"{summary[a]['layer_mean_depth_um'][i]:6.2f} "
+                 f"{summary[a]['layer_mean_power_W'][i]:6.1f}" for a in arms]
+        print(f"{i + 1:5d} {first['theta_K'][i]:8.0f} " + " ".join(f"{c:>15}" for c in cells))
+    hi = min(hi, len(first["theta_K"]))
+    print(f"\nRMS depth error over layers {lo}-{hi} (um): layer-mean / per-segment")
+    for a in arms:
+        print(f"  {a:<18} {summary[a]['layer_rms'] * 1e6:6.2f} / "
+              f"{summary[a]['segment_rms'] * 1e6:6.2f}")
+    best = min(arms, key=lambda a: summary[a]["layer_rms"])
+    mpc = next((a for a in arms if "solve_time" in summary[a]), None)
+    if mpc is not None:
+        st = summary[mpc]["solve_time"]
+        print(f"{mpc}: solve median {st['median_s'] * 1e3:.3f} ms; fallbacks "
+              f"{sum(f is not None for f in summary[mpc]['fallbacks'])}; powers within "
+              f"bounds: {summary[mpc]['power_within_bounds']}")
+    sentence = (f"On this one seed the lowest layer-mean error is {best}'s. One print cannot "
+                "rank controllers whose differences are below the seed-to-seed scatter")
+    plant = (reference or {}).get("summary", [{}])[0].get("fidelity")
+    floors_ = [f for f in (reference or {}).get("floors", [])
+               if f["geometry"] == summary["geometry"] and f["plant"] == plant]
+    if floors_:
+        sentence += f" (here {floors_[0]['layer']['value'] * 1e6:.2f} um on the layer mean)"
+    sentence += "; the paired 10-seed comparison is in docs/control.md"
+    comp = [c for c in (reference or {}).get("comparisons", [])
+            if c["kind"] == "agents" and c["geometry"] == summary["geometry"]
+            and c["plant"] == plant and {c["a"], c["b"]} == {"LPV-MPC", "nominal"}]
+    if comp:
+        c = comp[0]["layer_rms"]
+        mpc_first = comp[0]["a"] == "LPV-MPC"
+        d = c["diff"] if mpc_first else -c["diff"]
+        lo_, hi_ = (c["diff_lo"], c["diff_hi"]) if mpc_first else (-c["diff_hi"], -c["diff_lo"])
+        verdict = ("the MPC is lower" if hi_ < 0 else "the MPC is higher" if lo_ > 0
+                   else "no difference is resolved")
+        sentence += (f": MPC minus nominal {d * 1e6:+.2f} um [{lo_ * 1e6:+.2f}, "
+                     f"{hi_ * 1e6:+.2f}], {verdict}")
+    print(sentence + ".")
 
 
 # --------------------------------------------------------------------------- many agents
@@ -281,7 +370,7 @@ DEFAULT_FIDELITIES: dict[str, dict[str, Any]] = {"thermal dx=7um": {"fidelity": 
 
 
 _PACKAGES = ("lpbf_env", "agents")
-_EPISODE_FORMAT = "lpbf-gym evaluation print v2"
+_EPISODE_FORMAT = "lpbf-gym evaluation print v3"
 
 
 @functools.lru_cache(maxsize=1)
@@ -304,16 +393,23 @@ def code_revision() -> str:
 
 
 def agent_files(spec: str) -> list[Path]:
-    """The files an agent of ``spec`` is built from: the LPV model ``.npz`` of an MPC
-    (the shipped one by default), every file of an RL policy directory, none for open
-    loop. ``FileNotFoundError`` naming the spec if one is missing."""
+    """The files an agent of ``spec`` is built from: the LPV model ``.npz`` a
+    model-based agent names, or every shipped model (``agents/data/lpv_*.npz``: the one
+    used depends on the print's plant) if it names none; every file of an RL policy
+    directory; none for open loop. ``FileNotFoundError`` naming the spec if one is
+    missing."""
     name, arg, _ = _parse_spec(spec)
     if name == "open-loop":
         return []
+    if name in _MODEL_NAMES and not arg:
+        files = sorted(SHIPPED_DIR.glob("lpv_*.npz"))
+        if not files:
+            raise FileNotFoundError(f"agent spec {spec!r}: no shipped model in {SHIPPED_DIR}")
+        return files
     if name == "rl":
         path = Path(arg) if arg else Path(DEFAULT_POLICY_DIR)
     else:
-        path = Path(arg) if arg else DEFAULT_MODEL_PATH
+        path = Path(arg)
     if not path.exists():
         raise FileNotFoundError(f"agent spec {spec!r}: {path} not found")
     if path.is_dir():
@@ -366,7 +462,10 @@ def _warm_up(tasks: Sequence[Mapping[str, Any]]) -> None:
     warm_kernels([t["env_kwargs"] for t in tasks])
     for spec in dict.fromkeys(t["spec"] for t in tasks):
         env = make_env("brick", dx=18e-6, n_layers=2)
-        run_episode(env, make_agent(spec, env), seed=0)
+        name, arg, _ = _parse_spec(spec)
+        if name in _MODEL_NAMES and not arg:  # the tiny plant has no model of its own
+            spec = spec.replace(name, f"{name}:{DEFAULT_MODEL_PATH}", 1)
+        run_episode(env, make_agent(spec, env), seed=0, progress=False)
 
 
 def _episode_job(job: tuple) -> dict[str, Any]:
@@ -412,7 +511,31 @@ def evaluate_agents(agents: Mapping[str, str], geometries: Sequence[str] = ("bri
     episodes = run_prints(jobs, processes=processes, out=out, progress=progress,
                           backend=backend, address=address)
     return {"episodes": episodes, "summary": summarize(episodes, layers), "layers": list(layers),
-            "seeds": [int(s) for s in seeds]}
+            "seeds": [int(s) for s in seeds],
+            "aggregation": protocol.AGGREGATION.format(lo=layers[0], hi=layers[1]),
+            "comparisons": protocol.compare_arms(episodes, layers),
+            "floors": floors(episodes, layers)}
+
+
+def floors(episodes: Sequence[Mapping[str, Any]], layers: tuple[int, int] = (3, 10)
+           ) -> list[dict[str, Any]]:
+    """The floor (:func:`agents.protocol.floor`) of every plant and geometry on which an
+    open-loop agent printed at least two seeds (the first such agent)."""
+    out = []
+    done = set()
+    for ep in episodes:
+        key = (ep["fidelity"], ep["geometry"])
+        if key in done or not ep["spec"].startswith("open-loop"):
+            continue
+        eps = [e for e in episodes if (e["fidelity"], e["geometry"]) == key
+               and e["agent"] == ep["agent"] and e["n_layers_done"] == e["n_layers_planned"]]
+        if len(eps) < 2:
+            continue
+        done.add(key)
+        f = protocol.floor([e["depth_m"] for e in eps], [e["power_W"] for e in eps],
+                           ep["target_depth_m"], layers)
+        out.append({"plant": key[0], "geometry": key[1], "agent": ep["agent"], **f})
+    return out
 
 
 def run_prints(jobs: Sequence[tuple], processes: int = 1, out: Path | None = None,
@@ -617,7 +740,12 @@ def summarize(episodes: Sequence[Mapping[str, Any]],
         rms[done > 0] = np.sqrt(np.nanmean(window[done > 0] ** 2, axis=1))
         ok = rms[np.isfinite(rms)]
         t = np.concatenate([e["act_time_s"] for e in eps])
+        scores = [protocol.print_scores(np.asarray(e["depth_m"]), np.asarray(e["power_W"]),
+                                        e["target_depth_m"], layers) for e in eps]
         rows.append({
+            "layer_rms": protocol.bootstrap_mean([sc["layer_rms"] for sc in scores]),
+            "segment_rms": protocol.bootstrap_mean([sc["segment_rms"] for sc in scores]),
+            "segment_rms_per_seed_m": [sc["segment_rms"] for sc in scores],
             "fidelity": fid, "geometry": geom, "agent": label, "seeds": [e["seed"] for e in eps],
             "rms_depth_error_m": rms.tolist(),
             "rms_mean_m": float(ok.mean()) if ok.size else float("nan"),
@@ -644,29 +772,104 @@ def summarize(episodes: Sequence[Mapping[str, Any]],
     return rows
 
 
+def _ci(b: Mapping[str, Any], scale: float = 1e6, fmt: str = ".2f") -> str:
+    if not np.isfinite(b.get("mean", b.get("value", np.nan))):
+        return "-"
+    v = b.get("mean", b.get("value"))
+    return f"{v * scale:{fmt}} [{b['lo'] * scale:{fmt}}, {b['hi'] * scale:{fmt}}]"
+
+
 def markdown_table(summary: Sequence[Mapping[str, Any]],
                    layers: tuple[int, int] = (3, 10)) -> str:
-    """The evaluation summary as a Markdown table (micrometres, joules, milliseconds)."""
-    head = (f"| plant | geometry | agent | RMS depth error, layers {layers[0]}-{layers[1]} (um), "
-            "mean +- std over seeds | min - max (um) | bound violations | energy per layer (J) "
-            "| act median (ms) | act p95 (ms) | prints stopped by the plant |\n"
-            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n")
+    """The evaluation summary as a Markdown table (micrometres, joules, milliseconds):
+    per plant, geometry and agent the layer-mean and per-segment RMS depth error over
+    ``layers`` (:mod:`agents.protocol`: mean over seeds of the per-print RMS, with its
+    95 % bootstrap interval), bound violations, energy, act time, stopped prints."""
+    agg = protocol.AGGREGATION.format(lo=layers[0], hi=layers[1])
+    head = (f"Aggregation: {agg}; [95 % bootstrap interval over seeds].\n\n"
+            "| plant | geometry | agent | seeds | layer-mean RMS (um) | per-segment RMS (um) "
+            "| bound violations | energy per layer (J) | act median (ms) | act p95 (ms) "
+            "| prints stopped by the plant |\n"
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n")
 
     def stopped(r) -> str:
         return ", ".join(f"seed {s['seed']} after {s['layers_done']} layers"
                          for s in r.get("stopped", [])) or "none"
 
-    def rms(r) -> str:
-        if not np.isfinite(r["rms_mean_m"]):  # every print stopped before the window
-            return "no layer of the window | -"
-        return (f"{r['rms_mean_m'] * 1e6:.2f} +- {r['rms_std_m'] * 1e6:.2f} | "
-                f"{r['rms_min_m'] * 1e6:.2f} - {r['rms_max_m'] * 1e6:.2f}")
+    def seeds(r) -> str:
+        n = r["layer_rms"].get("n", len(r["seeds"]))
+        total = len(r["seeds"])
+        return f"{n}" if n == total else f"{n} of {total} (the others stopped before the window)"
 
-    lines = [f"| {r['fidelity']} | {r['geometry']} | {r['agent']} | {rms(r)} | "
-             f"{r['bound_violations']} | "
+    lines = [f"| {r['fidelity']} | {r['geometry']} | {r['agent']} | {seeds(r)} | "
+             f"{_ci(r['layer_rms'])} | {_ci(r['segment_rms'])} | {r['bound_violations']} | "
              f"{r['energy_per_layer_J']:.4f} | {r['act_median_s'] * 1e3:.3f} | "
              f"{r['act_p95_s'] * 1e3:.3f} | {stopped(r)} |" for r in summary]
     return head + "\n".join(lines) + "\n"
+
+
+def markdown_comparisons(comparisons: Sequence[Mapping[str, Any]],
+                         floors_: Sequence[Mapping[str, Any]] = ()) -> str:
+    """The paired comparisons (:func:`agents.protocol.compare_arms`) and floors as
+    Markdown: difference (um) and ratio with 95 % bootstrap intervals, and the share of
+    seeds on which the first arm was below the second."""
+    out = []
+    if floors_:
+        out.append("Floor (seed-to-seed scatter at a constant input, same quantity as the "
+                   "error) and the seeds' shared layer pattern beyond a quadratic trend:\n\n"
+                   "| plant | geometry | from | layer-mean floor (um) | per-segment floor (um) "
+                   "| shared pattern RMS (um) | its lag-1 autocorrelation |\n"
+                   "| --- | --- | --- | --- | --- | --- | --- |")
+        out += [f"| {f['plant']} | {f['geometry']} | {f['agent']} ({f['n_seeds']} seeds) | "
+                f"{_ci(f['layer'])} | {_ci(f['segment'])} | {f['pattern_rms'] * 1e6:.2f} | "
+                f"{f.get('pattern_lag1', float('nan')):+.2f} |" for f in floors_]
+        out.append("")
+    out.append("Paired comparisons (same seeds): a - b and a / b of the mean per-print RMS, "
+               "[95 % bootstrap interval]; 'a < b' the share of seeds on which a was "
+               "lower.\n\n"
+               "| geometry | a (plant) | b (plant) | layer-mean a - b (um) | ratio | a < b "
+               "| per-segment a - b (um) | ratio |\n"
+               "| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for c in comparisons:
+        la, sg = c["layer_rms"], c["segment_rms"]
+        out.append(
+            f"| {c['geometry']} | {c['a']} ({c['plant']}) | {c['b']} ({c['plant_b']}) | "
+            f"{la['diff'] * 1e6:+.2f} [{la['diff_lo'] * 1e6:+.2f}, {la['diff_hi'] * 1e6:+.2f}] | "
+            f"{la['ratio']:.2f} [{la['ratio_lo']:.2f}, {la['ratio_hi']:.2f}] | "
+            f"{la['a_below_b']:.0%} | "
+            f"{sg['diff'] * 1e6:+.2f} [{sg['diff_lo'] * 1e6:+.2f}, {sg['diff_hi'] * 1e6:+.2f}] | "
+            f"{sg['ratio']:.2f} [{sg['ratio_lo']:.2f}, {sg['ratio_hi']:.2f}] |")
+    return "\n".join(out) + "\n"
+
+
+def plot_comparisons(comparisons: Sequence[Mapping[str, Any]], path: str | Path,
+                     metric: str = "layer_rms", kind: str = "agents") -> Path:
+    """Paired differences a - b (um) with their 95 % intervals, one row per comparison
+    of ``kind``; zero drawn: an interval that crosses it is no difference."""
+    import matplotlib.pyplot as plt
+
+    rows = [c for c in comparisons if c["kind"] == kind]
+    if not rows:
+        raise ValueError(f"no comparisons of kind {kind!r}")
+    fig, ax = plt.subplots(figsize=(8, 0.35 * len(rows) + 1.2))
+    for k, c in enumerate(rows):
+        m = c[metric]
+        ax.errorbar(m["diff"] * 1e6, k, xerr=[[(m["diff"] - m["diff_lo"]) * 1e6],
+                                               [(m["diff_hi"] - m["diff"]) * 1e6]],
+                    fmt="o", color="C0" if m["diff_hi"] < 0 else
+                    ("C3" if m["diff_lo"] > 0 else "C7"), capsize=3)
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels([f"{c['geometry']}: {c['a']} - {c['b']}" + (
+        "" if kind == "agents" else f" ({c['plant']} - {c['plant_b']})") for c in rows],
+        fontsize=7)
+    ax.axvline(0.0, color="k", lw=0.8)
+    what = "layer-mean" if metric == "layer_rms" else "per-segment"
+    ax.set_xlabel(f"a - b, {what} RMS depth error (um)\n(paired seeds, 95 % bootstrap; "
+                  "blue: a lower, red: a higher, grey: not resolved)", fontsize=8)
+    ax.invert_yaxis()
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    return save_figure(fig, path)
 
 
 def plot_agent_layer_averages(summary: Sequence[Mapping[str, Any]], geometry: str,

@@ -38,10 +38,10 @@ import numpy as np
 
 from .io import atomic_write, code_version, dumps, json_default, read_npz, utc_now
 
-FORMAT = "lpbf-gym checkpoint v2"
+FORMAT = "lpbf-gym checkpoint v3"
 _META_KEY = "__metadata__"
 META_KEYS = frozenset({"format", "config", "state", "arrays", "code_version", "date", "layer",
-                       "fidelity", "n_particles"})
+                       "fidelity", "n_particles", "plant_version"})
 """The entries of a checkpoint's JSON metadata, no more and no fewer."""
 
 # --------------------------------------------------------------------------- schema
@@ -577,6 +577,9 @@ def load(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], dict[str,
         for key in ("layer", "n_particles"):
             if type(meta[key]) is not int:
                 raise ValueError(f"metadata entry {key!r} is {meta[key]!r}, not an int")
+        if not isinstance(meta["plant_version"], str) or not meta["plant_version"]:
+            raise ValueError(f"metadata entry 'plant_version' is {meta['plant_version']!r}, "
+                             "not a version name")
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from exc
     return entries, meta

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -16,6 +17,7 @@ from .geometry import Geometry, make_geometry
 from .sph.fidelity import make_plant
 from .sph.stability import T_CAP
 from .sph.thermal_plant import LayerResult, real_array
+from .versions import plant_version
 
 
 def cost_terms(depth: np.ndarray, power: np.ndarray, mask: np.ndarray, target_depth: float,
@@ -169,9 +171,11 @@ class LPBFLayerEnv(gym.Env):
     within scan and cooling: conduction, flow, rebinning, segment_measures) and the
     Numba ``threads`` used, a :class:`Timings` mapping (always equal to another, being
     measurements of the machine);
-    ``energy_balance``: J/m (laser_input, laser_expected, beam_off_part,
-    surface_losses, base_plate, powder_added, internal_change, residual,
-    relative_residual = |residual| / laser_input);
+    ``plant_version``: the version of the plant that computed the layer
+    (:mod:`lpbf_env.versions`; also in ``reset``'s info); ``energy_balance``: J/m
+    (laser_input, laser_expected, beam_off_part, surface_losses, base_plate,
+    powder_added, internal_change, residual, relative_residual = |residual| /
+    laser_input);
     ``n_clipped``, ``n_forced_off``: counts; ``trace``: (n, 5) fine trace
     (t s, depth m, length m, peak temperature K, beam x m); ``reward_terms``.
 
@@ -225,6 +229,8 @@ class LPBFLayerEnv(gym.Env):
         self.action_space = spaces.Box(p.power_min, p.power_max, (p.n_controls,), np.float32)
         self.observation_space = spaces.Box(0.0, T_CAP, (1,), np.float32)
         self.last_result: LayerResult | None = None
+        self.plant_version = plant_version(self.cfg.fidelity)
+        """The version of the plant behind this env (:mod:`lpbf_env.versions`)."""
 
     # ------------------------------------------------------------------ API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -233,7 +239,8 @@ class LPBFLayerEnv(gym.Env):
         theta = self.plant.reset(plant_seed)
         self.last_result = None
         self._prev_power = float(self.cfg.process.power_min)
-        info = {"next_mask": self.plant.next_mask(), "next_layer": 0, "theta": theta}
+        info = {"next_mask": self.plant.next_mask(), "next_layer": 0, "theta": theta,
+                "plant_version": self.plant_version}
         self._vtk_snapshot(new_episode=True)
         return self._obs(theta), info
 
@@ -287,6 +294,7 @@ class LPBFLayerEnv(gym.Env):
             "n_forced_off": n_forced_off,
             "trace": result.trace,
             "reward_terms": {"tracking": tracking, "smoothness": smooth},
+            "plant_version": self.plant_version,
         }
         return self._obs(result.theta_next), reward, terminated, False, info
 
@@ -327,7 +335,8 @@ class LPBFLayerEnv(gym.Env):
                      "prev_power": float(self._prev_power)}
         checkpoint.save(path, arrays, {"plant": plant_state, "env": env_state}, self.cfg,
                         {"layer": self.plant.layer, "fidelity": self.cfg.fidelity,
-                         "n_particles": self.plant.particles.n})
+                         "n_particles": self.plant.particles.n,
+                         "plant_version": self.plant_version})
 
     def load_checkpoint(self, path) -> None:
         """Continue the print saved in ``path``, on an env made with the same
@@ -339,7 +348,9 @@ class LPBFLayerEnv(gym.Env):
         :data:`lpbf_env.checkpoint.STATE_SCHEMA` describes (unknown or missing entries,
         another dtype or shape, values out of range, another fidelity's state), raises
         ``ValueError`` naming the file and the entry and leaves the env as it was.
-        Stepping on gives what the uninterrupted run gave, bit for bit.
+        Stepping on gives what the uninterrupted run gave, bit for bit. A checkpoint
+        of another plant version (:mod:`lpbf_env.versions`) loads with a warning
+        naming both versions.
         """
         from . import checkpoint
 
@@ -353,6 +364,11 @@ class LPBFLayerEnv(gym.Env):
         self.np_random = rng
         self._prev_power = prev_power
         self.last_result = None
+        if meta["plant_version"] != self.plant_version:
+            # the state is still valid physics; what follows is the new plant's
+            warnings.warn(f"{path}: saved by plant version {meta['plant_version']!r}, this "
+                          f"env runs {self.plant_version!r}; the print continues on the "
+                          "current plant", UserWarning, stacklevel=2)
 
     # ----------------------------------------------------------- VTK export
     def _vtk_setup(self, vtk_dir, vtk_every) -> None:

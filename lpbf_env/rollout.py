@@ -86,12 +86,17 @@ def run_episode(env, agent, seed: int | None = 0, label: str | None = None,
                 stop_on: tuple[type[BaseException], ...] = ()) -> EpisodeRecord:
     """Print a whole part with ``agent.act(observation, info)`` choosing each layer.
 
+    The agent's ``reset()`` (if it has one) is called first: a controller reused
+    across prints starts each one afresh (its estimate, warm start and history).
+
     An exception of a type in ``stop_on`` raised by a layer ends the print there: the
     finished layers are kept and the message goes to ``EpisodeRecord.error`` (e.g.
     ``stop_on=(StabilityError,)``, a plant that diverged); any other exception
     propagates.
     """
     obs, info = env.reset(seed=seed)
+    if callable(getattr(agent, "reset", None)):
+        agent.reset()
     p = env.unwrapped.cfg.process
     rec = EpisodeRecord(label or repr(agent), p.scan_time, p.cooling_time)
     n = env.unwrapped.cfg.process.n_layers

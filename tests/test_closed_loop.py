@@ -2,16 +2,16 @@
 
 A model is identified from the plant at that resolution (the paper's protocol,
 fewer prints), then the LPV-MPC prints the brick against open loop at 125 W:
-once as the paper's controller (no disturbance estimate) and once as the default
-agent (offset-free estimate, gain 0.5).
+once as the paper's controller (no estimator) and once as the default agent (the
+Kalman filter on the depth bias, :mod:`agents.estimation`, with the generic noise
+figures of a model that carries none and no update from the first layer).
 
-On this plant the layer-mean depth alternates by about 1.5 um from layer to layer
-(25 um layers on a 10 um lattice get 2 or 3 rows of powder), which the
-layer-to-layer estimate follows one layer late. Measured at seeds 1 / 2 (mean
-|error| after layer 1): paper form 2.17 / 1.76 um, gain 0.2 2.36 / 1.96 um,
-gain 0.5 2.97 / 2.46 um, open loop 2.58 / 2.14 um. So the estimate pays on the
-nominal plant and wins under model mismatch (README); the default's miss here is
-recorded as an expected failure, not hidden behind a looser bound.
+On this plant the layer-mean depth alternates from layer to layer (25 um layers on
+a 10 um lattice). The retired fixed-gain estimate (L = 0.5) followed that pattern
+one layer late and lost to open loop here (mean |error| after layer 1: 2.97 um
+against 2.58 um, seed 1); the filter, whose gain falls as it averages layers,
+does not. One seed is a regression check; the paired 10-seed comparison is the
+evaluation of docs/control.md.
 """
 
 import numpy as np
@@ -36,7 +36,7 @@ def coarse_model():
 
 @pytest.fixture(scope="module")
 def brick_runs(coarse_model):
-    agents = {"mpc": LPVMPCAgent(model=coarse_model, disturbance_gain=0.0),
+    agents = {"mpc": LPVMPCAgent(model=coarse_model, estimator="off"),
               "default": LPVMPCAgent(model=coarse_model),
               "open": OpenLoopAgent(125.0)}
     recs = compare(agents, geometry="brick", seed=1, progress=False, **COARSE)
@@ -54,10 +54,11 @@ def test_closed_loop_tracks_target_after_first_layer(brick_runs):
     assert m["mpc"]["power_within_bounds"]
 
 
-@pytest.mark.xfail(strict=True, reason="known miss: the offset-free estimate (gain 0.5) follows "
-                   "the plant's layer-to-layer alternation; 2.97 um against 2.58 um open loop")
 def test_default_offset_free_agent_beats_open_loop_on_the_nominal_plant(brick_runs):
     _, m = brick_runs
+    print(f"mean |error| after layer 1: default {m['default']['mean_abs_error_after_skip_um']:.2f}"
+          f" um, paper form {m['mpc']['mean_abs_error_after_skip_um']:.2f} um, open loop "
+          f"{m['open']['mean_abs_error_after_skip_um']:.2f} um")
     assert (m["default"]["mean_abs_error_after_skip_um"]
             < m["open"]["mean_abs_error_after_skip_um"])
 

@@ -5,18 +5,22 @@ import pytest
 
 from agents.evaluate import (
     evaluate_agents,
+    markdown_comparisons,
     markdown_table,
     plot_agent_layer_averages,
+    plot_comparisons,
     summarize,
 )
 from agents.metrics import rms_depth_error
 from lpbf_env.rollout import EpisodeRecord
 
 TINY = {"tiny dx=18um": {"fidelity": "thermal", "dx": 18e-6}}
+SHIPPED = "agents/data/lpv_thermal_dx7.npz"
+"""The shipped model, named: the tiny plant has none of its own (a recorded mismatch)."""
 
 
 def _run(seeds, agents=None):
-    agents = agents or {"open loop 125 W": "open-loop:125", "MPC fast": "mpc-fast"}
+    agents = agents or {"open loop 125 W": "open-loop:125", "MPC fast": f"mpc-fast:{SHIPPED}"}
     return evaluate_agents(agents, geometries=("brick",), seeds=seeds, fidelities=TINY,
                            layers=(1, 2), progress=False, n_layers=2)
 
@@ -66,7 +70,14 @@ def test_bound_violations_are_counted():
 
 def test_table_and_figure(twice, tmp_path):
     table = markdown_table(twice[0]["summary"], (1, 2))
-    assert table.count("\n") == 4 and "| tiny dx=18um | brick | MPC fast |" in table
+    assert table.count("\n") == 6 and "| tiny dx=18um | brick | MPC fast | 2 |" in table
+    assert "mean over seeds of the per-print RMS over layers 1-2" in table
+    res = twice[0]
+    assert {(c["a"], c["b"]) for c in res["comparisons"]} == {("open loop 125 W", "MPC fast")}
+    assert res["floors"][0]["agent"] == "open loop 125 W"
+    text = markdown_comparisons(res["comparisons"], res["floors"])
+    assert "| brick | open loop 125 W (tiny dx=18um) | MPC fast (tiny dx=18um) |" in text
+    assert plot_comparisons(res["comparisons"], tmp_path / "c.png").stat().st_size > 1000
     path = plot_agent_layer_averages(twice[0]["summary"], "brick", "tiny dx=18um",
                                      tmp_path / "f.png")
     assert path.stat().st_size > 1000
@@ -132,7 +143,8 @@ def test_a_print_the_plant_stops_keeps_its_finished_layers(monkeypatch):
     assert "| seed 1 after 1 layers |" in markdown_table(res["summary"], (1, 2))
     alone = summarize([b], (2, 2))  # the stopped print alone, scored on layer 2 only
     assert np.isnan(alone[0]["rms_mean_m"])
-    assert "| no layer of the window | - |" in markdown_table(alone, (2, 2))
+    assert "| 0 of 1 (the others stopped before the window) | - | - |" in markdown_table(
+        alone, (2, 2))
 
 
 # --------------------------------------------------------------------------- cache keys
@@ -259,7 +271,28 @@ def test_table_heading_states_the_scored_layers(tmp_path):
                               seeds="0-1", fidelities="thermal:18e-6", learning_curve=None)
     plan = cli.check_arguments(args)
     assert plan["layers"] == (3, 4) and plan["seeds"] == [0, 1]
-    row = {"fidelity": "f", "geometry": "brick", "agent": "a", "rms_mean_m": 1e-6,
-           "rms_std_m": 0.0, "rms_min_m": 1e-6, "rms_max_m": 1e-6, "bound_violations": 0,
+    ci = {"mean": 1e-6, "lo": 1e-6, "hi": 1e-6, "n": 2}
+    row = {"fidelity": "f", "geometry": "brick", "agent": "a", "seeds": [0, 1],
+           "layer_rms": ci, "segment_rms": ci, "bound_violations": 0,
            "energy_per_layer_J": 0.1, "act_median_s": 1e-3, "act_p95_s": 1e-3}
-    assert "layers 3-4 (um)" in markdown_table([row], plan["layers"])
+    assert "per-print RMS over layers 3-4;" in markdown_table([row], plan["layers"])
+
+
+def test_rescore_writes_the_tables_again_without_printing(twice, tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent.parent / "scripts" / "run"))
+    try:
+        import evaluate as cli
+    finally:
+        sys.path.pop(0)
+    src = tmp_path / "part_evaluation.json"
+    src.write_text(json.dumps(twice[0]))
+    figures = cli.rescore(src, tmp_path / "again", "part")
+    table = (tmp_path / "again" / "part_table.md").read_text()
+    assert "| tiny dx=18um | brick | MPC fast | 2 |" in table and "Paired comparisons" in table
+    assert all(f.exists() for f in figures)
+    again = json.loads((tmp_path / "again" / "part_evaluation.json").read_text())
+    assert again["summary"] == json.loads(json.dumps(twice[0]["summary"]))

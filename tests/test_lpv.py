@@ -402,3 +402,52 @@ def test_a_print_cut_short_by_instability_keeps_its_layers(monkeypatch):
     assert ds.depth.shape == (3, N)
     assert list(ds.metadata["stability_errors"]) == ["0"]
     assert "33 m/s" in ds.metadata["stability_errors"]["0"]
+
+
+def _output_noise_data(n_prints: int, seed: int):
+    """Prints of the synthetic model with the noise on the measured output (the
+    output-error setting): three-section powers, theta rising with the layer."""
+    from agents.lpv.identification import IdentificationData
+
+    m = synthetic_model()
+    rng = np.random.default_rng(seed)
+    th, dep, le, pw, pi, la, mk = [], [], [], [], [], [], []
+    for p in range(n_prints):
+        theta = 293.0
+        for layer in range(8):
+            u = np.repeat(rng.uniform(100, 150, 3), [14, 13, 13])
+            mask = np.ones(40, dtype=bool)
+            x = m.simulate(theta, u, mask)
+            dep.append(x[:, 0] + rng.normal(0, 2e-6, 40))
+            le.append(x[:, 1] + rng.normal(0, 10e-6, 40))
+            th.append(theta)
+            pw.append(u)
+            pi.append(p)
+            la.append(layer)
+            mk.append(mask)
+            theta = 293.0 + 80.0 * (layer + 1) + rng.normal(0, 10)
+    meta = {"fidelity": "synthetic", "dx": 7e-6, "melt_pool_measure": "liquidus"}
+    return m, IdentificationData(np.array(th), np.array(dep), np.array(le), np.array(pw),
+                                 np.array(pi), np.array(la), np.array(mk), meta)
+
+
+def test_output_error_fit_beats_the_equation_error_start_on_its_own_criterion():
+    from agents.lpv.output_error import fit_output_error, select_knots
+
+    truth, data = _output_noise_data(8, 0)
+    _, held_out = _output_noise_data(4, 1)
+    eq = LPVModel.fit_joint(data, n_knots=3, smoothness=1e-2)
+    oe = fit_output_error(data, n_knots=3, max_nfev=200)
+    info = oe.metadata["identification"]
+    assert info["kept"] == "output_error" and info["cost_end"] < info["cost_start"]
+    assert oe.rmse(data)["depth"] < eq.rmse(data)["depth"]
+    # on separate prints it is at the noise (2 um) and no worse than the start
+    assert oe.rmse(held_out)["depth"] <= eq.rmse(held_out)["depth"] * 1.01
+    assert oe.rmse(held_out)["depth"] < 2.1e-6
+    A, B, _, _ = oe.at(600.0)
+    At, Bt, _, _ = truth.at(600.0)
+    gain = np.linalg.solve(np.eye(2) - A, B)[0]
+    assert gain == pytest.approx(np.linalg.solve(np.eye(2) - At, Bt)[0], rel=0.03)
+    # a flat error surface: the one-standard-error rule takes the fewest knots
+    chosen, table = select_knots(data, knot_grid=(2, 4), folds=2)
+    assert chosen == 2 and [r["n_knots"] for r in table] == [2, 4]

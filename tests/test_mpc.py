@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
 
-import agents.mpc.agent as mpc
+import agents.model_agent as model_agent
 from agents.base import Agent
+from agents.estimation import BiasNoise
 from agents.lpv import LPVModel, run_starts, simulate_affine, synthetic_model
 from agents.mpc import LPVMPCAgent, solve_condensed
+from agents.nominal import NominalAgent
 from lpbf_env.config import ControlWeights
 
 N = 40
@@ -25,8 +27,8 @@ def model() -> LPVModel:
 @pytest.fixture(scope="module")
 def pair(model):
     """One agent per solver, shared by the read-only tests of this module."""
-    return (LPVMPCAgent(model, solver="cvxpy", disturbance_gain=0.0),
-            LPVMPCAgent(model, solver="fast", disturbance_gain=0.0))
+    return (LPVMPCAgent(model, solver="cvxpy", estimator="off"),
+            LPVMPCAgent(model, solver="fast", estimator="off"))
 
 
 def _overhang_mask(rng: np.random.Generator) -> np.ndarray:
@@ -140,7 +142,7 @@ def test_paths_agree_on_random_problems(pair, model):
 @pytest.mark.parametrize("form", ["lit", "paper"])
 def test_solution_matches_independent_reference(model, form):
     w = ControlWeights(laser_off_cost=form)
-    agents = [LPVMPCAgent(model, solver=s, weights=w, disturbance_gain=0.0)
+    agents = [LPVMPCAgent(model, solver=s, weights=w, estimator="off")
               for s in ("cvxpy", "fast")]
     for theta, mask in _random_problems(9, seed=2, model=model):
         theta32 = float(np.float32(theta))  # what the agent reads from a float32 observation
@@ -161,7 +163,7 @@ def test_lit_form_on_a_mask_with_holes_against_brute_force(model):
     paper = _reference_solution(model, theta, mask, D_REF, 1.0, 0.05, 100.0, 150.0, "paper")
     assert np.linalg.norm(ref - paper) / np.linalg.norm(ref) > 1e-2  # the forms differ here
     for solver in ("cvxpy", "fast"):
-        agent = LPVMPCAgent(model, solver=solver, disturbance_gain=0.0)
+        agent = LPVMPCAgent(model, solver=solver, estimator="off")
         u = agent.act(np.array([theta]), {"next_mask": mask})
         assert agent.last["fallback"] is None
         assert np.linalg.norm(u - ref) / np.linalg.norm(ref) < 1e-5
@@ -184,7 +186,7 @@ def test_first_move_is_charged_against_u_min_with_an_interior_plan(model, form):
     ref = _reference_solution(model, theta, mask, D_REF, 1.0, 3.0, 100.0, 150.0, form)
     assert 101.0 < ref[first] < 149.0  # interior first lit power
     for solver in ("cvxpy", "fast"):
-        agent = LPVMPCAgent(model, solver=solver, weights=w, disturbance_gain=0.0)
+        agent = LPVMPCAgent(model, solver=solver, weights=w, estimator="off")
         u = agent.act(np.array([theta]), {"next_mask": mask})
         assert abs(u[first] - ref[first]) < 1e-3
         assert np.linalg.norm(u - ref) / np.linalg.norm(ref) < 1e-5
@@ -296,21 +298,21 @@ def test_closed_loop_tracks_reference_on_mismatched_plant(model, solver):
     "solver, options", [("cvxpy", {"max_iter": 1}), ("fast", {"max_iter": 0})]
 )
 def test_failed_solve_falls_back_to_the_other_solver(model, solver, options):
-    agent = LPVMPCAgent(model, solver=solver, solver_options=options, disturbance_gain=0.0)
+    agent = LPVMPCAgent(model, solver=solver, solver_options=options, estimator="off")
     mask = np.ones(N, dtype=bool)
     mask[-5:] = False
     u = agent.act(np.array([600.0]), {"next_mask": mask})
     assert agent.last["fallback"] == "other_solver"
     assert agent.last["status"] != "optimal"
     assert agent.last["attempts"][1][1] == "optimal"
-    ref = LPVMPCAgent(model, solver="fast", disturbance_gain=0.0).act(
+    ref = LPVMPCAgent(model, solver="fast", estimator="off").act(
         np.array([600.0]), {"next_mask": mask})
     np.testing.assert_allclose(u, ref, rtol=1e-4)
     assert np.isfinite(agent.last["solve_time_s"])
 
 
 def test_fallback_chain_last_plan_then_nominal(model, monkeypatch):
-    agent = LPVMPCAgent(model, solver="fast", disturbance_gain=0.0)
+    agent = LPVMPCAgent(model, solver="fast", estimator="off")
     mask = np.ones(N, dtype=bool)
     good = agent.act(np.array([600.0]), {"next_mask": mask})
 
@@ -342,7 +344,7 @@ def test_fallback_chain_last_plan_then_nominal(model, monkeypatch):
 
 def test_cvxpy_inaccurate_solution_is_checked(model, monkeypatch):
     # A solver claiming success with an infeasible answer must not be applied.
-    agent = LPVMPCAgent(model, solver="cvxpy", disturbance_gain=0.0)
+    agent = LPVMPCAgent(model, solver="cvxpy", estimator="off")
     entry = agent._build_cvxpy(None)
     real = entry["problem"].solve
 
@@ -394,13 +396,14 @@ def test_offset_free_estimator_removes_a_constant_bias(model):
     delta = 1.5e-6  # m per segment on c_depth: a ~3 um steady depth offset
     mask = np.ones(N, dtype=bool)
     mask[:4] = False
+    noise = BiasNoise(measurement_std=0.3e-6, process_std=0.0, prior_std=2e-6)
 
     def plant(theta, u):
         A, B, c, _ = model.at(theta)
         return simulate_affine(A, B, c + np.array([delta, 0.0]), u, run_starts(mask))[:, 0]
 
-    def loop(gain):
-        agent = LPVMPCAgent(model, solver="fast", disturbance_gain=gain)
+    def loop(estimator):
+        agent = LPVMPCAgent(model, solver="fast", estimator=estimator, noise=noise)
         info = {"next_mask": mask}
         errors = []
         for k in range(12):
@@ -411,55 +414,159 @@ def test_offset_free_estimator_removes_a_constant_bias(model):
             info = {"next_mask": mask, "depth": d, "power": u, "theta": theta}
         return agent, np.array(errors)
 
-    agent, err_on = loop(0.5)
-    _, err_off = loop(0.0)
-    assert agent.disturbance == pytest.approx(delta, rel=1e-3)
+    agent, err_on = loop("kalman")
+    _, err_off = loop("off")
+    # noiseless measurements of a constant: the filter converges to it
+    assert agent.disturbance == pytest.approx(delta, rel=0.05)
     assert abs(err_off[-1]) > 2e-6  # without it the bias stays
-    assert abs(err_on[-1]) < 0.01 * abs(err_off[-1])
-    assert np.all(np.abs(np.diff(np.abs(err_on[1:]))) >= 0)  # error shrinks layer by layer
-    assert abs(err_on[0] - err_off[0]) < 1e-12  # first layer: nothing measured yet
+    assert abs(err_on[-1]) < 0.05 * abs(err_off[-1])
+    # layers 1 and 2 are planned before a measurement is used (layer 1 is skipped)
+    np.testing.assert_allclose(err_on[:2], err_off[:2], atol=1e-12)
+    assert agent.bias.n_updates == 11 - noise.skip_layers
 
 
-def test_offset_free_estimate_is_exact_with_gain_one(model):
-    agent = LPVMPCAgent(model, solver="fast", disturbance_gain=1.0)
+def test_kalman_filter_gain_follows_its_noise_figures():
+    from agents.estimation import BiasKalman
+
+    noise = BiasNoise(measurement_std=1e-6, process_std=0.2e-6, prior_std=3e-6)
+    f = BiasKalman(noise)
+    gains = [f.update(0.0) for _ in range(200)]
+    assert gains[0] == pytest.approx(9.0 / 10.0)  # p0 / (p0 + r)
+    assert gains[-1] == pytest.approx(noise.steady_gain, rel=1e-9)
+    assert all(g1 >= g2 for g1, g2 in zip(gains, gains[1:], strict=False))
+    # q = 0: the estimate is the prior-weighted running mean of the measurements
+    g = BiasKalman(BiasNoise(measurement_std=1e-6, process_std=0.0, prior_std=1e3))
+    xs = np.array([1.0, 3.0, 2.0, 6.0]) * 1e-6
+    for x in xs:
+        g.update(x)
+    assert g.estimate == pytest.approx(xs.mean(), rel=1e-9)
+    with pytest.raises(ValueError, match="measurement_std"):
+        BiasNoise(measurement_std=0.0, process_std=0.0, prior_std=1e-6)
+    with pytest.raises(ValueError, match="process_std"):
+        BiasNoise(measurement_std=1e-6, process_std=float("nan"), prior_std=1e-6)
+
+
+def test_noise_fit_recovers_the_generating_figures():
+    from agents.estimation import fit_bias_noise
+
+    rng = np.random.default_rng(3)
+    q, r = 0.5e-6, 0.5e-6
+    seqs = []
+    for _ in range(80):
+        b = rng.normal(0.0, 2e-6)
+        seq = []
+        for _ in range(12):
+            seq.append(b + rng.normal(0.0, r))
+            b += rng.normal(0.0, q)
+        seqs.append(np.array(seq))
+    noise, report = fit_bias_noise(seqs, prior_std=2e-6)
+    assert noise.measurement_std == pytest.approx(r, rel=0.1)
+    assert noise.process_std == pytest.approx(q, rel=0.2)
+    assert report["likelihood_ratio"] > 10.0  # a drift is detected
+    # white noise about a constant per print: no drift found
+    flat = [np.full(9, rng.normal(0.0, 2e-6)) + rng.normal(0.0, r, 9) for _ in range(60)]
+    noise0, report0 = fit_bias_noise(flat, prior_std=2e-6)
+    assert noise0.process_std < 0.1 * r and report0["likelihood_ratio"] < 4.0
+
+
+def test_bias_measurement_is_exact_on_a_biased_model(model):
+    agent = LPVMPCAgent(model, solver="fast",
+                        noise=BiasNoise(measurement_std=1e-12, process_std=0.0,
+                                        prior_std=1e-3, skip_layers=0))
     mask = np.ones(N, dtype=bool)
     u = agent.act(np.array([600.0]), {"next_mask": mask})
     A, B, c, _ = model.at(600.0)
     d = simulate_affine(A, B, c + np.array([-0.7e-6, 0.0]), u)[:, 0]
     agent.act(np.array([620.0]), {"next_mask": mask, "depth": d, "power": u, "theta": 600.0})
-    assert agent.disturbance == pytest.approx(-0.7e-6, rel=1e-9)
+    assert agent.disturbance == pytest.approx(-0.7e-6, rel=1e-6)
     agent.reset()
-    assert agent.disturbance == 0.0
+    assert agent.disturbance == 0.0 and agent.history == []
+
+
+def test_compiled_model_pieces_match_the_reference(model):
+    from agents.estimation import bias_measurement
+    from agents.lpv.fast import bias_ls, depth_run, model_at
+
+    rng = np.random.default_rng(0)
+    for theta in (100.0, 450.0, 777.7, 5000.0):
+        A, B, c, cl = model.at(theta)
+        A2, B2, c2, cl2 = model_at(model.thetas, model.A, model.B, model.c, theta)
+        np.testing.assert_allclose(A2, A, rtol=1e-14)
+        np.testing.assert_allclose(c2, c, rtol=1e-14)
+        assert cl == cl2
+        mask = rng.random(N) > 0.3
+        u = np.where(mask, rng.uniform(100, 150, N), 0.0)
+        d = rng.uniform(10e-6, 40e-6, N)
+        for lit in (True, False):
+            ref = simulate_affine(A, B, c, u, run_starts(mask) if lit else None)[:, 0]
+            np.testing.assert_allclose(depth_run(A, B, c, u, mask, lit), ref, rtol=1e-12)
+            got, ok = bias_ls(A, B, c, u, d, mask, lit)
+            assert ok and got == pytest.approx(bias_measurement(A, B, c, u, d, mask, lit),
+                                               rel=1e-10)
 
 
 # --------------------------------------------------------------------------- env coupling
 
 
-def test_from_env_takes_settings_from_the_env_and_uses_the_shipped_model():
+def test_from_env_takes_settings_from_the_env_and_its_plants_model():
     import gymnasium as gym
 
     import lpbf_env  # noqa: F401
 
-    env = gym.make("LPBF-Overhang-v0", dx=14e-6, n_layers=3, target_depth=25e-6,
+    env = gym.make("LPBF-Overhang-v0", dx=7e-6, n_layers=3, target_depth=25e-6,
                    power_min=90.0, power_max=140.0, r=0.1, laser_off_cost="paper")
     agent = LPVMPCAgent.from_env(env)
-    assert agent.model.metadata["fidelity"] == "thermal"  # the shipped file
+    meta = agent.model.metadata
+    assert (meta["fidelity"], meta["dx"], meta["melt_pool_measure"]) == ("thermal", 7e-6,
+                                                                          "liquidus")
+    assert meta["plant_version"] == env.unwrapped.plant_version
+    assert agent.mismatches == []
     assert agent.target_depth == 25e-6
     assert (agent.power_min, agent.power_max) == (90.0, 140.0)
     assert agent.weights.r == 0.1 and not agent.lit_form
     assert agent.solver == "fast"
     np.testing.assert_array_equal(agent.masks, env.unwrapped.geometry.masks)
-    agent.check_env(env)  # consistent: no error
+    assert agent.check_env(env) == []  # consistent: no error, no process mismatch
     u = agent.act(np.array([600.0]), {"next_layer": 0})  # mask taken from the geometry
     assert np.all(u[~agent.masks[0]] == 0.0) and np.all(u[agent.masks[0]] >= 90.0)
     other = LPVMPCAgent(agent.model)  # defaults: 30 um, 100-150 W
     with pytest.raises(ValueError, match="power_min.*target_depth"):
         other.check_env(env)
     env.close()
+    box = gym.make("LPBF-Brick-v0", dx=7e-6, n_layers=2, melt_pool_measure="box")
+    assert LPVMPCAgent.from_env(box).model.metadata["melt_pool_measure"] == "box"
+    fluid = gym.make("LPBF-Brick-v0", dx=7e-6, n_layers=2, fidelity="thermofluid",
+                     powder="rainfall")
+    assert NominalAgent.from_env(fluid).model.metadata["fidelity"] == "thermofluid"
+
+
+def test_from_env_refuses_a_plant_without_a_model_and_warns_on_an_explicit_one():
+    import gymnasium as gym
+
+    import lpbf_env  # noqa: F401
+    from agents.model_agent import ModelMismatchWarning
+
+    env = gym.make("LPBF-Brick-v0", dx=14e-6, n_layers=2)
+    with pytest.raises(ValueError, match=r"dx: model 7e-06, env 1.4e-05"):
+        LPVMPCAgent.from_env(env)
+    with pytest.raises(ValueError, match=r"dx: model"):
+        NominalAgent.from_env(env)
+    with pytest.warns(ModelMismatchWarning, match=r"dx: model 7e-06, env 1.4e-05"):
+        agent = LPVMPCAgent.from_env(env, model=model_agent.DEFAULT_MODEL_PATH)
+    assert [m[0] for m in agent.mismatches] == ["dx"]
+    with pytest.raises(ValueError, match="model of another plant"):
+        agent.check_env(env)
+    # a changed process is a mismatch the agent reports, not an error
+    thin = gym.make("LPBF-Brick-v0", dx=7e-6, n_layers=2, layer_thickness=20e-6,
+                    absorptivity=0.3)
+    with pytest.warns(ModelMismatchWarning, match="layer_thickness"):
+        agent = LPVMPCAgent.from_env(thin)
+    fields = [m[0] for m in agent.check_env(thin)]
+    assert fields == ["layer_thickness", "absorptivity"]
 
 
 def test_horizon_mismatch_with_model_or_env_is_an_error(model):
-    shipped = mpc.load_default_model()
+    shipped = model_agent.load_model()
     with pytest.raises(ValueError, match="n_controls"):
         LPVMPCAgent(shipped, horizon=20)
     agent = LPVMPCAgent(model, solver="fast")
@@ -495,14 +602,14 @@ def test_bad_inputs_are_rejected(model):
     with pytest.raises(ValueError):
         LPVMPCAgent(model, solver="nope")
     with pytest.raises(ValueError):
-        LPVMPCAgent(model, solver="fast", disturbance_gain=1.5)
+        LPVMPCAgent(model, solver="fast", estimator="proportional")
     agent = LPVMPCAgent(model, solver="fast")
     with pytest.raises(ValueError):
         agent.act(np.array([500.0]), {"next_mask": np.ones(N - 1, dtype=bool)})
 
 
 def test_missing_default_model_names_the_command(tmp_path, monkeypatch):
-    monkeypatch.setattr(mpc, "DEFAULT_MODEL_PATH", tmp_path / "absent.npz")
+    monkeypatch.setattr(model_agent, "DEFAULT_MODEL_PATH", tmp_path / "absent.npz")
     with pytest.raises(FileNotFoundError, match=r"python scripts/run/identify\.py"):
         LPVMPCAgent()
 

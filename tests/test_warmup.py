@@ -49,12 +49,14 @@ def test_warm_kernels_leaves_nothing_to_compile(tmp_path):
 
 WARM_EVAL = """
 from agents.evaluate import _warm_up
-_warm_up([{"spec": "mpc", "env_kwargs": {"dx": 18e-6, "n_layers": 2}}])
+_warm_up([{"spec": "mpc:agents/data/lpv_thermal_dx7.npz",
+           "env_kwargs": {"dx": 18e-6, "n_layers": 2}}])
 """
 
 EVAL = """
 from agents.evaluate import evaluate_agents
-evaluate_agents({"LPV-MPC": "mpc"}, geometries=("overhang",), seeds=(1,), processes=1,
+evaluate_agents({"LPV-MPC": "mpc:agents/data/lpv_thermal_dx7.npz"}, geometries=("overhang",),
+                seeds=(1,), processes=1,
                 fidelities={"thermal": {"fidelity": "thermal", "dx": 14e-6}},
                 progress=False, n_layers=3)
 """

@@ -303,6 +303,19 @@ class IdentificationData:
 # --------------------------------------------------------------------------- data generation
 
 
+def plant_metadata(env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """What a model identified on the env of ``env_kwargs`` must carry to be matched to
+    an env later (:mod:`agents.lpv.shipped`): the plant version and the process
+    conditions (layer thickness m, absorptivity -)."""
+    from lpbf_env.config import make_config
+    from lpbf_env.versions import plant_version
+
+    cfg = make_config(None, **{k: v for k, v in env_kwargs.items() if k != "limits"})
+    return {"plant_version": plant_version(cfg.fidelity),
+            "process": {"layer_thickness": float(cfg.process.layer_thickness),
+                        "absorptivity": float(cfg.laser.absorptivity)}}
+
+
 def _env_provenance(env: Any, env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """Fidelity and dx of an environment: its configuration if it exposes one, else kwargs."""
     out: dict[str, Any] = {

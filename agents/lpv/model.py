@@ -555,13 +555,7 @@ def _joint_solve(dataset: IdentificationData, knots: np.ndarray,
     rows = [X / math.sqrt(n)]
     rhs = [Y / math.sqrt(n)]
     if smoothness > 0.0 and kk > 2:
-        h = np.diff(knots)
-        hbar = float(np.mean(h))
-        D = np.zeros((kk - 2, kk))
-        for r in range(kk - 2):
-            D[r, r] = hbar / h[r]
-            D[r, r + 1] = -hbar / h[r] - hbar / h[r + 1]
-            D[r, r + 2] = hbar / h[r + 1]
+        D = slope_change_matrix(knots)
         rows.append(math.sqrt(smoothness) * np.kron(D, np.eye(4)))
         rhs.append(np.zeros((4 * (kk - 2), 2)))
     sol, *_ = np.linalg.lstsq(np.vstack(rows), np.vstack(rhs), rcond=None)
@@ -572,6 +566,35 @@ def _joint_solve(dataset: IdentificationData, knots: np.ndarray,
     return A, B, c
 
 
+def print_folds(dataset: IdentificationData, folds: int
+                ) -> list[tuple[IdentificationData, IdentificationData]]:
+    """(training, held-out) data of each of ``folds`` groups of whole prints."""
+    prints = np.unique(dataset.print_index)
+    folds = int(min(folds, prints.size))
+    if folds < 2:
+        raise ValueError("cross-validation needs at least two prints")
+    out = []
+    for g in np.array_split(prints, folds):
+        held = np.isin(dataset.print_index, g)
+        out.append((dataset.subset(~held), dataset.subset(held)))
+    return out
+
+
+def slope_change_matrix(knots: np.ndarray) -> np.ndarray:
+    """(K-2, K) second differences of knot values, scaled by the mean knot spacing: row r
+    is the change of slope at knot r + 1 (the smoothness penalty of the joint fit)."""
+    kk = knots.size
+    D = np.zeros((max(kk - 2, 0), kk))
+    if kk > 2:
+        h = np.diff(knots)
+        hbar = float(np.mean(h))
+        for r in range(kk - 2):
+            D[r, r] = hbar / h[r]
+            D[r, r + 1] = -hbar / h[r] - hbar / h[r + 1]
+            D[r, r + 2] = hbar / h[r + 1]
+    return D
+
+
 def cross_validate(dataset: IdentificationData, knot_grid: Sequence[int],
                    smoothness_grid: Sequence[float], folds: int = 5) -> list[dict[str, float]]:
     """Free-run depth RMSE (m) of :meth:`LPVModel.fit_joint` on held-out prints.
@@ -580,19 +603,13 @@ def cross_validate(dataset: IdentificationData, knot_grid: Sequence[int],
     smoothness) pair is fitted on all but one group and scored on that one.
     :return: one row per pair: ``n_knots``, ``smoothness``, ``depth_rmse`` (m).
     """
-    prints = np.unique(dataset.print_index)
-    folds = int(min(folds, prints.size))
-    if folds < 2:
-        raise ValueError("cross-validation needs at least two prints")
-    groups = np.array_split(prints, folds)
+    splits = print_folds(dataset, folds)
     table = []
     for nk in knot_grid:
         for lam in smoothness_grid:
             se = 0.0
             count = 0.0
-            for g in groups:
-                train = dataset.subset(~np.isin(dataset.print_index, g))
-                test = dataset.subset(np.isin(dataset.print_index, g))
+            for train, test in splits:
                 knots = theta_knots(train.theta, int(nk))
                 A, B, c = _joint_solve(train, knots, float(lam))
                 r = LPVModel(knots, A, B, c).rmse(test)

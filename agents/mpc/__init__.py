@@ -29,15 +29,19 @@ Two solvers, same problem:
 * ``solver="fast"`` (default, :mod:`agents.mpc.qp`): the problem condensed to the N
   power variables, a dense strictly convex box-constrained QP, solved by a Numba
   projected-Newton method (Bertsekas 1982) warm started from the previous layer's plan.
+* ``solver="daqp"``: the same condensed QP handed to DAQP, a maintained dual
+  active-set solver (the ``control`` extra).
 * ``solver="cvxpy"`` (:mod:`agents.mpc.cvxpy_form`): the sparse state-space form in
   CVXPY, one DPP problem per distinct laser-on set, solved by OSQP with warm starts.
   Needs the ``control`` extra.
 
-The agent, its disturbance estimator and its fallback chain: :mod:`agents.mpc.agent`.
+The agent and its fallback chain: :mod:`agents.mpc.agent`; its bias estimate:
+:mod:`agents.estimation`.
 """
 
-from agents.mpc.agent import DEFAULT_MODEL_PATH, SOLVERS, LPVMPCAgent, load_default_model
-from agents.mpc.qp import FAST_STATUS, solve_condensed
+from agents.model_agent import DEFAULT_MODEL_PATH
+from agents.mpc.agent import SOLVERS, LPVMPCAgent, load_default_model
+from agents.mpc.qp import FAST_STATUS, plan_layer, solve_condensed
 
 __all__ = ["DEFAULT_MODEL_PATH", "FAST_STATUS", "SOLVERS", "LPVMPCAgent", "load_default_model",
-           "solve_condensed"]
+           "plan_layer", "solve_condensed"]

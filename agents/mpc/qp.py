@@ -15,6 +15,8 @@ import math
 import numpy as np
 from numba import njit
 
+from agents.lpv.fast import depth_run, model_at
+
 FAST_DEFAULTS: dict[str, int | float] = {"max_iter": 100, "tol": 1e-10}
 """Default settings of :func:`solve_condensed`: iteration limit and projected-gradient
 tolerance (scaled units)."""
@@ -293,3 +295,63 @@ def solve_condensed(
     obj = float(0.5 * v @ H @ v + f @ v + const)
     return v, int(status), int(it), obj
 
+
+
+def condensed(A: np.ndarray, bv: np.ndarray, cv: np.ndarray, dinv: float, q: float, r: float,
+              n: int, lit: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """(H, f, const) of the scaled, condensed OCP (arguments as :func:`solve_condensed`):
+    what any dense QP solver is handed."""
+    if lit is None:
+        return _condense(A, bv, cv, dinv, q, r, n)
+    return _condense_lit(A, bv, cv, dinv, q, r, np.asarray(lit, dtype=np.bool_))
+
+
+@njit(cache=True)
+def plan_layer(thetas, As, Bs, cs, theta, delta, mask, lit_form, power_min, power_span,
+               depth_scale, target_depth, q, r, x0, max_iter, tol):  # pragma: no cover
+    """The fast path's whole plan of one layer, in one compiled call.
+
+    The model at ``theta`` (K) from its knots (``thetas`` (K,), ``As`` (K, 2, 2),
+    ``Bs``, ``cs`` (K, 2), SI) plus the bias ``delta`` (m) on the depth equation,
+    scaled (:mod:`agents.mpc`: v = (u - u_min) / span, z = x / D with D =
+    ``depth_scale``), condensed and solved by :func:`_box_qp` from the warm start
+    ``x0``; then the powers (W, 0 where ``mask`` is off, clipped to the bounds) and
+    the model's depth under them.
+
+    :return: (u (N,) W, v (N,), predicted depth (N,) m, cost (the OCP's, -), status
+        code, iterations, clamped).
+    """
+    n = mask.shape[0]
+    A, B, c, clamped = model_at(thetas, As, Bs, cs, theta)
+    c[0] += delta
+    bv = np.empty(2)
+    cv = np.empty(2)
+    for a in range(2):
+        bv[a] = B[a] * (power_span / depth_scale)
+        cv[a] = (B[a] * power_min + c[a]) / depth_scale
+    dinv = depth_scale / target_depth
+    off = -power_min / power_span
+    lo = np.empty(n)
+    hi = np.empty(n)
+    for i in range(n):
+        lo[i] = 0.0 if mask[i] else off
+        hi[i] = 1.0 if mask[i] else off
+    if lit_form:
+        H, f, const = _condense_lit(A, bv, cv, dinv, q, r, mask)
+    else:
+        H, f, const = _condense(A, bv, cv, dinv, q, r, n)
+    v, status, it = _box_qp(H, f, lo, hi, x0.copy(), max_iter, tol)
+    obj = const
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += H[i, j] * v[j]
+        obj += 0.5 * v[i] * acc + f[i] * v[i]
+    u = np.empty(n)
+    for i in range(n):
+        if mask[i]:
+            u[i] = min(max(power_min + power_span * v[i], power_min), power_min + power_span)
+        else:
+            u[i] = 0.0
+    depth = depth_run(A, B, c, u, mask, lit_form)
+    return u, v, depth, obj, status, it, clamped

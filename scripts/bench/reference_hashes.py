@@ -3,7 +3,10 @@
 Each reference print runs through ``gym.make`` at 125 W with seed 0 and is reduced
 to one SHA-256 over every layer's per-segment depth, length and peak temperature
 (both melt pool measures), theta, and the plant's final enthalpy and particle
-positions. Same hash before and after a change: bit-identical results.
+positions. Same hash before and after a change: bit-identical results. Each hash is
+compared with the one recorded for the fidelity's current plant version
+(:data:`lpbf_env.versions.REFERENCE_HASHES`): a change that alters one must bump
+that version.
 
     python scripts/bench/reference_hashes.py [--out runs/reference_hashes.json]
 """
@@ -59,12 +62,19 @@ def main() -> None:
     ap.add_argument("--only", default="", help="comma-separated substrings of reference names")
     args = ap.parse_args()
     wanted = [s for s in args.only.split(",") if s]
+    from lpbf_env.versions import PLANT_VERSIONS, REFERENCE_HASHES
+
     hashes = {}
     for name, kwargs in REFERENCES.items():
         if wanted and not any(w in name for w in wanted):
             continue
         hashes[name] = reference_hash(kwargs)
-        print(f"{hashes[name][:16]}  {name}", flush=True)
+        version = PLANT_VERSIONS[kwargs.get("fidelity", "thermal")]
+        recorded = REFERENCE_HASHES.get(version, {}).get(name)
+        verdict = ("matches " + version if recorded == hashes[name][:16] else
+                   f"DIFFERS from {version}'s {recorded}: bump the plant version "
+                   "(lpbf_env/versions.py)" if recorded else f"not recorded for {version}")
+        print(f"{hashes[name][:16]}  {name}  ({verdict})", flush=True)
     if args.out:
         from lpbf_env.io import atomic_write
 

@@ -43,13 +43,48 @@ import numpy as np
 
 from agents.evaluate import (
     evaluate_agents,
+    markdown_comparisons,
     markdown_table,
     plot_agent_layer_averages,
+    plot_comparisons,
     plot_learning_curve,
 )
+from agents.model_agent import DEFAULT_MODEL_PATH
 from lpbf_env.config import FIDELITIES
 
-LABELS = {"mpc": "LPV-MPC", "mpc-cvxpy": "LPV-MPC (CVXPY)", "rl": "RL (shipped)"}
+LABELS = {"mpc": "LPV-MPC", "mpc-fast": "LPV-MPC", "mpc-daqp": "LPV-MPC (DAQP)",
+          "mpc-cvxpy": "LPV-MPC (CVXPY)", "mpc-paper": "LPV-MPC, paper (no estimator)",
+          "nominal": "nominal", "rl": "RL (shipped)"}
+
+NOMINAL_PLANT = {"thermal dx=7um": {"fidelity": "thermal", "dx": 7e-6}}
+MISMATCHES = {"absorptivity 0.24": {"absorptivity": 0.24},
+              "absorptivity 0.30": {"absorptivity": 0.30},
+              "layer thickness 20 um": {"layer_thickness": 20e-6},
+              "layer thickness 30 um": {"layer_thickness": 30e-6}}
+"""The mismatched plants of the controller study: the model was identified at
+absorptivity 0.27 and 25 um layers."""
+
+PRESETS: dict[str, list[dict]] = {
+    "controllers": [
+        {"name": "nominal plant",
+         "agents": {"open loop 125 W": "open-loop:125", "nominal": "nominal",
+                    "LPV-MPC, paper (no estimator)": "mpc-paper", "LPV-MPC": "mpc",
+                    "RL (shipped)": "rl"},
+         "geometries": ["brick", "overhang"], "seeds": list(range(10)),
+         "fidelities": NOMINAL_PLANT},
+        {"name": "mismatch",
+         "agents": {"nominal": "nominal", "LPV-MPC, paper (no estimator)": "mpc-paper",
+                    "LPV-MPC": "mpc"},
+         "geometries": ["brick"], "seeds": list(range(10)),
+         "fidelities": {**NOMINAL_PLANT,
+                        **{k: {**NOMINAL_PLANT["thermal dx=7um"], **v}
+                           for k, v in MISMATCHES.items()}}},
+    ],
+}
+"""Named evaluations (``--preset``): ``controllers`` is the controller study of
+docs/control.md: open loop, nominal, the paper's MPC, the default MPC and the shipped
+RL policy on 10 paired seeds, brick and overhang, on the default plant; then the model-based agents
+on the brick under each mismatch (the nominal-plant prints are shared, cached)."""
 
 
 def label_of(spec: str) -> str:
@@ -129,7 +164,10 @@ def learning_curve(runs: list[str], out: Path, processes: int) -> Path:
     kw = {k: v for k, v in meta["eval_env_kwargs"].items()}
     fid = f"{kw.get('fidelity', 'thermal')} dx={kw.get('dx', 7e-6) * 1e6:g}um"
     layers = tuple(meta.get("layers", (3, 10)))
-    res = evaluate_agents({"LPV-MPC": "mpc", "open loop 125 W": "open-loop:125"},
+    # the training plant (often dx = 14 um) has no model of its own: the shipped one,
+    # named, is a recorded mismatch (agents.lpv.shipped)
+    res = evaluate_agents({"LPV-MPC (shipped model)": f"mpc:{DEFAULT_MODEL_PATH}",
+                           "open loop 125 W": "open-loop:125"},
                           seeds=seeds, fidelities={fid: kw}, layers=layers,
                           processes=processes, out=out / "learning_curve_baselines")
     base = {f"{r['agent']} ({fid}, same seeds)": r["rms_mean_m"] for r in res["summary"]}
@@ -172,13 +210,69 @@ def check_arguments(args: argparse.Namespace) -> dict:
         for run in args.learning_curve.split(","):
             if not (Path(run) / "evaluations.npz").is_file():
                 raise FileNotFoundError(f"--learning-curve: {run}/evaluations.npz not found")
-    if not args.agents and not args.learning_curve:
+    if not args.agents and not args.learning_curve and not getattr(args, "preset", None):
         raise ValueError("nothing to do: pass --agents and/or --learning-curve")
     return plan
 
 
+def write_results(res: dict, out: Path, name: str = "") -> list[Path]:
+    """``evaluation.json``, ``table.md`` (summary, floors, paired comparisons) and the
+    figures of one evaluation in ``out`` (``name`` prefixes the files)."""
+    layers = tuple(res["layers"])
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"{name}_" if name else ""
+    (out / f"{stem}evaluation.json").write_text(json.dumps(res, indent=1))
+    text = (markdown_table(res["summary"], layers) + "\n"
+            + markdown_comparisons(res["comparisons"], res["floors"]))
+    (out / f"{stem}table.md").write_text(text)
+    print(text)
+    figures = []
+    default = res["summary"][0]["fidelity"]
+    for g in dict.fromkeys(r["geometry"] for r in res["summary"]):
+        figures.append(plot_agent_layer_averages(res["summary"], g, default,
+                                                 out / f"{stem}layer_averages_{g}.png"))
+    for kind in ("agents", "plants"):
+        if any(c["kind"] == kind for c in res["comparisons"]):
+            figures.append(plot_comparisons(res["comparisons"],
+                                            out / f"{stem}paired_{kind}.png", kind=kind))
+    return figures
+
+
+def rescore(path: Path, out: Path, name: str = "") -> list[Path]:
+    """Tables and figures of a written ``evaluation.json``, scored again with this
+    version's protocol (its prints are kept in the file): no print runs."""
+    from agents.evaluate import floors, summarize
+    from agents.protocol import AGGREGATION, compare_arms
+
+    res = json.loads(Path(path).read_text())
+    layers = tuple(res["layers"])
+    res.update(summary=summarize(res["episodes"], layers),
+               comparisons=compare_arms(res["episodes"], layers),
+               floors=floors(res["episodes"], layers),
+               aggregation=AGGREGATION.format(lo=layers[0], hi=layers[1]))
+    return write_results(res, out, name)
+
+
+def run_preset(name: str, args: argparse.Namespace, out: Path) -> list[Path]:
+    figures = []
+    for part in PRESETS[name]:
+        print(f"\n== {name}: {part['name']} ==", flush=True)
+        res = evaluate_agents(part["agents"], geometries=part["geometries"],
+                              seeds=part["seeds"], fidelities=part["fidelities"],
+                              processes=args.processes, out=out, backend=args.backend,
+                              address=args.address, layers=(3, 10), n_layers=10)
+        figures += write_results(res, out, part["name"].replace(" ", "_"))
+    return figures
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--rescore", default=None, metavar="EVALUATION_JSON",
+                    help="write the tables and figures of an evaluation.json again, scored "
+                         "with this version's protocol (no print runs)")
+    ap.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                    help="a named evaluation (overrides --agents, --geometries, --seeds, "
+                         "--fidelities): " + ", ".join(sorted(PRESETS)))
     ap.add_argument("--agents", default="mpc,open-loop:125,rl", help="comma-separated specs")
     ap.add_argument("--geometries", default="brick,overhang")
     ap.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,3,7")
@@ -194,27 +288,31 @@ def main() -> None:
     ap.add_argument("--figures", default=None, help="also copy the figures to this directory")
     ap.add_argument("--out", default="runs/eval")
     args = ap.parse_args()
+    if args.rescore:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        stem = Path(args.rescore).stem.removesuffix("evaluation").rstrip("_")
+        figures = rescore(Path(args.rescore), out, stem)
+        print("written:", ", ".join(str(f) for f in figures))
+        return
+    if args.preset:
+        args.agents = None
     try:
-        plan = check_arguments(args)
+        plan = check_arguments(args) if not args.preset else {}
     except (ValueError, FileNotFoundError) as exc:
         ap.error(str(exc))  # exits with status 2 before anything is printed
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     figures: list[Path] = []
+    if args.preset:
+        figures += run_preset(args.preset, args, out)
     if args.agents:
         agents, fids, geoms, layers = plan["agents"], plan["fids"], plan["geoms"], plan["layers"]
         res = evaluate_agents(agents, geometries=geoms, seeds=plan["seeds"],
                               fidelities=fids, processes=args.processes, out=out,
                               backend=args.backend, address=args.address, layers=layers,
                               n_layers=args.n_layers)
-        (out / "evaluation.json").write_text(json.dumps(res, indent=1))
-        table = markdown_table(res["summary"], layers)
-        (out / "table.md").write_text(table)
-        print(table)
-        default = next(iter(fids))
-        for g in geoms:
-            figures.append(plot_agent_layer_averages(res["summary"], g, default,
-                                                     out / f"rl_layer_averages_{g}.png"))
+        figures += write_results(res, out)
     if args.learning_curve:
         figures.append(learning_curve(args.learning_curve.split(","), out, args.processes))
     if args.figures:

@@ -13,12 +13,15 @@ Runs ``--n-train`` brick prints of ``--n-layers`` layers with random three-secti
 power profiles (U[100, 150] W per section, seeded) and an independent validation
 set made the same way. Fifteen layers (the paper prints ten) make the data reach
 the theta the closed loop reaches (overhang, ten layers). Fits the interpolated
-LPV model in one least squares (:meth:`agents.lpv.LPVModel.fit_joint`: hat
-functions in theta, knots and smoothness by cross-validation over the training
-prints), once per melt pool measure (the liquidus crossing, the env's default,
-and the paper's bounding box), and reports the depth and length RMSE (um) of each
-model simulated through each layer from x0 = 0 with the applied powers, next to
-the paper's table and the paper's one-model-per-layer fit. Writes the models
+LPV model (hat functions in theta) by output error (``--method output-error``, the
+default: the free-run error the model is scored on, minimised by a trust-region Gauss-Newton
+method from the equation-error fit, knots by cross-validation over the training prints and
+the one-standard-error rule, :mod:`agents.lpv.output_error`) or by the one-step
+equation error alone (``--method joint``, :meth:`agents.lpv.LPVModel.fit_joint`),
+once per melt pool measure (the liquidus crossing, the env's default, and the
+paper's bounding box). Reports the depth and length RMSE (um) of each model
+simulated through each layer from x0 = 0 with the applied powers, beside the other
+method's, the paper's table and the paper's one-model-per-layer fit. Writes the models
 (``--out``, default the shipped ``agents/data/lpv_thermal_dx7.npz``, and
 ``<out>_box.npz``), the datasets (HDF5), a JSON report and the model-validation
 figure. A print that raises a ``StabilityError`` (the thermo-fluid plant's checks)
@@ -37,7 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.lpv import LPVModel
-from agents.lpv.identification import IdentificationData, generate_dataset
+from agents.lpv.identification import IdentificationData, generate_dataset, plant_metadata
+from agents.lpv.output_error import fit_output_error
 from agents.lpv.plots import plot_validation
 
 PAPER_RMSE_UM = {"depth": (3.71, 3.38), "length": (15.81, 15.87)}
@@ -56,6 +60,8 @@ def main() -> None:
     ap.add_argument("--processes", type=int, default=2,
                     help="local worker processes, or CPUs of the local Ray instance")
     ap.add_argument("--backend", default="process", choices=["process", "ray"])
+    ap.add_argument("--method", default="output-error", choices=["output-error", "joint"],
+                    help="the fit of the shipped model (the other is reported beside it)")
     ap.add_argument("--address", default=None,
                     help="Ray cluster to join ('auto' or host:port); default: start one")
     ap.add_argument("--resume", action="store_true",
@@ -97,7 +103,7 @@ def main() -> None:
         sets["val"] = sets["train"].prints(held)
         sets["train"] = sets["train"].prints(prints[:-args.val_from_train])
     measures = ("liquidus", "box")
-    models, rmse, rmse_per_layer = {}, {}, {}
+    models, rmse, rmse_per_layer, rmse_joint = {}, {}, {}, {}
     theta_range = {name: [float(ds.theta.min()), float(ds.theta.max())]
                    for name, ds in sets.items()}
     command = "python scripts/run/identify.py " + " ".join(
@@ -106,12 +112,18 @@ def main() -> None:
     for measure in measures:
         train = sets["train"].with_measure(measure)
         val = sets["val"].with_measure(measure)
-        model = LPVModel.fit_joint(train, metadata={"melt_pool_measure": measure})
+        joint = LPVModel.fit_joint(train, metadata={"melt_pool_measure": measure})
+        if args.method == "output-error":
+            model = fit_output_error(train, metadata={"melt_pool_measure": measure})
+        else:
+            model = joint
         per_layer = LPVModel.fit(train)
         rmse[measure] = {"train": model.rmse(train), "val": model.rmse(val)}
+        rmse_joint[measure] = {"train": joint.rmse(train), "val": joint.rmse(val)}
         rmse_per_layer[measure] = {"train": per_layer.rmse(train), "val": per_layer.rmse(val)}
         model.metadata.update({"validation_rmse": rmse[measure]["val"],
-                               "theta_range": theta_range, "command": command})
+                               "theta_range": theta_range, "command": command,
+                               **plant_metadata(env_kwargs)})
         models[measure] = model
     out = Path(args.out)
     models["liquidus"].save(out)
@@ -123,7 +135,10 @@ def main() -> None:
           for m in measures}
     um_pl = {m: {n: {k: rmse_per_layer[m][n][k] * 1e6 for k in ("depth", "length")}
                  for n in rmse_per_layer[m]} for m in measures}
-    report = {"rmse_um": um, "rmse_um_one_model_per_layer": um_pl,
+    um_joint = {m: {n: {k: rmse_joint[m][n][k] * 1e6 for k in ("depth", "length")}
+                    for n in rmse_joint[m]} for m in measures}
+    report = {"method": args.method, "rmse_um": um, "rmse_um_one_model_per_layer": um_pl,
+              "rmse_um_equation_error_joint": um_joint,
               "n_clamped_val": {m: rmse[m]["val"]["n_clamped"] for m in measures},
               "n_knots": {m: models[m].metadata["n_knots"] for m in measures},
               "smoothness": {m: models[m].metadata["smoothness"] for m in measures},
@@ -142,6 +157,9 @@ def main() -> None:
             print(f"{k + ' ' + measure:<22} {um[measure]['train'][k]:8.2f} "
                   f"{um[measure]['val'][k]:8.2f} {PAPER_RMSE_UM[k][0]:12.2f} "
                   f"{PAPER_RMSE_UM[k][1]:10.2f}")
+        print(f"  equation-error joint fit, {measure}: depth "
+              f"{um_joint[measure]['train']['depth']:.2f} / "
+              f"{um_joint[measure]['val']['depth']:.2f} um (train / val)")
         print(f"  one model per layer (the paper's method), {measure}: depth "
               f"{um_pl[measure]['train']['depth']:.2f} / {um_pl[measure]['val']['depth']:.2f}"
               " um (train / val)")

@@ -1,0 +1,124 @@
+"""Compiled pieces of the LPV model used once per layer by the agents: the model at a
+theta, the lit-run simulation and the least-squares bias of a printed layer.
+
+Plain functions over arrays (Numba, cached): the agents call them from ``act``,
+where a few microseconds of NumPy overhead per call would be most of the time.
+They compute what :meth:`agents.lpv.LPVModel.at`, :func:`agents.lpv.simulate_affine`
+and :func:`agents.estimation.bias_measurement` compute (tests hold them equal).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def model_at(thetas, As, Bs, cs, theta):  # pragma: no cover - compiled
+    """(A (2, 2), B (2,), c (2,), clamped) of the hat-function model at ``theta`` (K):
+    linear, elementwise, between the knots; the edge knot outside them (clamped)."""
+    k = thetas.shape[0]
+    A = np.empty((2, 2))
+    B = np.empty(2)
+    c = np.empty(2)
+    if theta <= thetas[0] or theta >= thetas[k - 1]:
+        j = 0 if theta <= thetas[0] else k - 1
+        clamped = theta < thetas[0] or theta > thetas[k - 1]
+        A[:, :] = As[j]
+        B[:] = Bs[j]
+        c[:] = cs[j]
+        return A, B, c, clamped
+    j = np.searchsorted(thetas, theta, side="right") - 1
+    w = (theta - thetas[j]) / (thetas[j + 1] - thetas[j])
+    for a in range(2):
+        B[a] = (1.0 - w) * Bs[j, a] + w * Bs[j + 1, a]
+        c[a] = (1.0 - w) * cs[j, a] + w * cs[j + 1, a]
+        for b in range(2):
+            A[a, b] = (1.0 - w) * As[j, a, b] + w * As[j + 1, a, b]
+    return A, B, c, False
+
+
+@njit(cache=True)
+def depth_run(A, B, c, power, mask, lit_form):  # pragma: no cover - compiled
+    """Model depth at the end of every segment (m, (N,)) under ``power`` (W), from x = 0;
+    with ``lit_form`` every lit run of ``mask`` restarts from x = 0."""
+    n = power.shape[0]
+    out = np.empty(n)
+    d = 0.0
+    ell = 0.0
+    for i in range(n):
+        if lit_form and mask[i] and (i == 0 or not mask[i - 1]):
+            d = 0.0
+            ell = 0.0
+        nd = A[0, 0] * d + A[0, 1] * ell + B[0] * power[i] + c[0]
+        ell = A[1, 0] * d + A[1, 1] * ell + B[1] * power[i] + c[1]
+        d = nd
+        out[i] = d
+    return out
+
+
+@njit(cache=True)
+def bias_ls(A, B, c, power, depth, mask, lit_form):  # pragma: no cover - compiled
+    """(delta, ok): the least-squares bias (m per segment on the depth equation) that
+    explains the measured ``depth`` (m) on the lit segments, and False if none is lit.
+
+    delta = sum s_i r_i / sum s_i^2, r the measured minus the predicted depth, s the
+    depth response to a unit bias (the model with B = 0, c = [1, 0])."""
+    n = power.shape[0]
+    d = 0.0
+    ell = 0.0
+    s0 = 0.0
+    s1 = 0.0
+    num = 0.0
+    den = 0.0
+    for i in range(n):
+        if lit_form and mask[i] and (i == 0 or not mask[i - 1]):
+            d = 0.0
+            ell = 0.0
+            s0 = 0.0
+            s1 = 0.0
+        nd = A[0, 0] * d + A[0, 1] * ell + B[0] * power[i] + c[0]
+        ell = A[1, 0] * d + A[1, 1] * ell + B[1] * power[i] + c[1]
+        d = nd
+        ns0 = A[0, 0] * s0 + A[0, 1] * s1 + 1.0
+        s1 = A[1, 0] * s0 + A[1, 1] * s1
+        s0 = ns0
+        if mask[i]:
+            num += s0 * (depth[i] - d)
+            den += s0 * s0
+    if den > 0.0:
+        return num / den, True
+    return 0.0, False
+
+
+@njit(cache=True)
+def layer_bias(thetas, As, Bs, cs, theta, power, depth, mask, lit_form):  # pragma: no cover
+    """:func:`bias_ls` of the model at ``theta`` (K): one compiled call per layer."""
+    A, B, c, _ = model_at(thetas, As, Bs, cs, theta)
+    return bias_ls(A, B, c, power, depth, mask, lit_form)
+
+
+@njit(cache=True)
+def free_run_layers(thetas, As, Bs, cs, theta, power, mask):  # pragma: no cover - compiled
+    """Free-run states of many layers: row k simulated at ``theta[k]`` (K) under
+    ``power[k]`` (W), every lit run of ``mask[k]`` from x = 0; returns depth and length
+    (m), each (n_layers, N), 0 where the laser is off."""
+    n_rows, n = power.shape
+    depth = np.zeros((n_rows, n))
+    length = np.zeros((n_rows, n))
+    for k in range(n_rows):
+        A, B, c, _ = model_at(thetas, As, Bs, cs, theta[k])
+        d = 0.0
+        ell = 0.0
+        for i in range(n):
+            if not mask[k, i]:
+                continue
+            if i == 0 or not mask[k, i - 1]:
+                d = 0.0
+                ell = 0.0
+            nd = A[0, 0] * d + A[0, 1] * ell + B[0] * power[k, i] + c[0]
+            ell = A[1, 0] * d + A[1, 1] * ell + B[1] * power[k, i] + c[1]
+            d = nd
+            depth[k, i] = d
+            length[k, i] = ell
+    return depth, length
