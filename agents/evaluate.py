@@ -8,6 +8,7 @@ against open loop on one part with its figures.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import json
@@ -63,10 +64,13 @@ def compare(agents: Mapping[str, Any], geometry: str = "brick", seed: int = 0,
 
 _NAMES = ("mpc", "mpc-fast", "mpc-daqp", "mpc-cvxpy", "mpc-paper", "nominal", "open-loop", "rl")
 _MODEL_NAMES = ("mpc", "mpc-fast", "mpc-daqp", "mpc-cvxpy", "mpc-paper", "nominal")
-_OPTIONS = {"estimator": ESTIMATORS}
+_OPTIONS: dict[str, tuple[str, ...] | None] = {"estimator": ESTIMATORS,
+                                                "measurement_std": None, "process_std": None}
+"""Options of a model-based spec: the estimator, and the bias filter's noise figures
+(m, overriding the model's ``bias_noise``; None: a number)."""
 _SPEC_HELP = ("use mpc[:model], mpc-daqp[:model], mpc-cvxpy[:model], mpc-paper[:model], "
               "nominal[:model], open-loop[:W] or rl[:policy dir]; an MPC or nominal agent "
-              "optionally with ?estimator=kalman|off")
+              "optionally with ?estimator=kalman|off,measurement_std=<m>,process_std=<m>")
 
 
 def _parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
@@ -91,9 +95,20 @@ def _parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
         if name not in _MODEL_NAMES or key not in _OPTIONS or not eq:
             raise ValueError(f"agent spec {spec!r}: option {item!r} is not one of "
                              f"{list(_OPTIONS) if name in _MODEL_NAMES else []}")
-        if value not in _OPTIONS[key]:
+        choices = _OPTIONS[key]
+        if choices is None:
+            try:
+                num = float(value)
+            except ValueError:
+                raise ValueError(f"agent spec {spec!r}: option {key}={value!r} is not a "
+                                 "number (m)") from None
+            if not (math.isfinite(num) and 0.0 <= num <= 1e-4) or (
+                    key == "measurement_std" and num == 0.0):
+                raise ValueError(f"agent spec {spec!r}: option {key}={value} m must lie in "
+                                 f"{'(0' if key == 'measurement_std' else '[0'}, 1e-4]")
+        elif value not in choices:
             raise ValueError(f"agent spec {spec!r}: option {key}={value!r}; choose one of "
-                             f"{list(_OPTIONS[key])}")
+                             f"{list(choices)}")
         options[key] = value
     if name == "mpc-paper" and options.get("estimator", "off") != "off":
         raise ValueError(f"agent spec {spec!r}: mpc-paper is the MPC without an estimator")
@@ -109,7 +124,9 @@ def make_agent(spec: str, env: gym.Env | None = None) -> Any:
       ``"mpc-paper"``: the paper's controller, no estimator;
     - ``"nominal"``: the model's steady-state power at theta, constant over the layer,
       with the same estimate (:class:`agents.nominal.NominalAgent`);
-    - each of these with ``":<model .npz>"`` and ``"?estimator=kalman|off"``;
+    - each of these with ``":<model .npz>"``, ``"?estimator=kalman|off"`` and the bias
+      filter's noise figures ``"?measurement_std=<m>,process_std=<m>"`` (over the
+      model's ``bias_noise``);
     - ``"open-loop"`` or ``"open-loop:<W>"`` (125 W by default);
     - ``"rl"`` (the shipped policy) or ``"rl:<policy directory>"``.
 
@@ -120,6 +137,8 @@ def make_agent(spec: str, env: gym.Env | None = None) -> Any:
     """
     name, arg, options = _parse_spec(spec)
     if name in _MODEL_NAMES:
+        noise = {k: float(options.pop(k)) for k in ("measurement_std", "process_std")
+                 if k in options}
         kw: dict[str, Any] = {"model": arg or None, **options}
         if name == "nominal":
             cls: Any = NominalAgent
@@ -129,12 +148,17 @@ def make_agent(spec: str, env: gym.Env | None = None) -> Any:
             if name == "mpc-paper":
                 kw["estimator"] = "off"
         if env is None:
-            return cls(**kw)
-        with warnings.catch_warnings():
-            # a deliberate mismatch (an explicit model, a changed process) is recorded
-            # in agent.mismatches and in the print's result
-            warnings.simplefilter("ignore", ModelMismatchWarning)
-            return cls.from_env(env, **kw)
+            agent = cls(**kw)
+        else:
+            with warnings.catch_warnings():
+                # a deliberate mismatch (an explicit model, a changed process) is recorded
+                # in agent.mismatches and in the print's result
+                warnings.simplefilter("ignore", ModelMismatchWarning)
+                agent = cls.from_env(env, **kw)
+        if noise:
+            agent.set_noise(dataclasses.replace(agent.noise, **noise,
+                                                source=f"agent spec {spec!r}"))
+        return agent
     if name == "open-loop":
         return OpenLoopAgent(float(arg) if arg else 125.0)
     return RLAgent(arg or None, trusted=False)  # pickle-free files only, never model.zip

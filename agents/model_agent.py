@@ -214,6 +214,13 @@ class ModelAgent(BaseAgent):
                              f"{type(self).__name__}.from_env): " + "; ".join(bad))
         return model_mismatches(self.model, env, PROCESS_FIELDS)
 
+    def set_noise(self, noise: BiasNoise) -> None:
+        """Use other noise figures for the bias filter (it restarts from its prior)."""
+        if not isinstance(noise, BiasNoise):
+            raise TypeError(f"noise must be a BiasNoise, got {type(noise).__name__}")
+        self.noise = noise
+        self.bias = BiasKalman(noise)
+
     # ----------------------------------------------------------------- properties
 
     @property

@@ -93,6 +93,28 @@ def test_unknown_agent_spec_is_rejected():
         make_agent("dqn")
 
 
+def test_model_agent_specs_build_the_agent_they_name():
+    from agents.evaluate import make_agent
+    from agents.mpc import LPVMPCAgent
+    from agents.nominal import NominalAgent
+
+    paper = make_agent("mpc-paper")
+    assert isinstance(paper, LPVMPCAgent) and paper.estimator == "off"
+    assert make_agent("mpc-daqp").solver == "daqp"
+    nom = make_agent("nominal?estimator=off")
+    assert isinstance(nom, NominalAgent) and nom.estimator == "off"
+    drift = make_agent("mpc?measurement_std=1e-6,process_std=1e-6")
+    assert (drift.noise.measurement_std, drift.noise.process_std) == (1e-6, 1e-6)
+    assert drift.bias.noise is drift.noise and drift.noise.steady_gain > 0.5
+    for bad, what in (("mpc-paper?estimator=kalman", "without an estimator"),
+                      ("mpc?process_std=-1e-6", "must lie in"),
+                      ("mpc?measurement_std=0", "must lie in"),
+                      ("nominal?process_std=many", "not a number"),
+                      ("open-loop?estimator=off", "is not one of")):
+        with pytest.raises(ValueError, match=what):
+            make_agent(bad)
+
+
 def test_evaluation_runs_on_the_sweep_runner_and_resumes(tmp_path, twice):
     agents = {"open loop 125 W": "open-loop:125"}
     kw = dict(geometries=("brick",), seeds=(0, 1), fidelities=TINY, layers=(1, 2),
