@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.lpv.model import run_starts, simulate_affine
+from agents.lpv.fast import bias_ls
 
 
 @dataclass(frozen=True)
@@ -157,15 +157,13 @@ def bias_measurement(A: np.ndarray, B: np.ndarray, c: np.ndarray, power: np.ndar
     :param mask: the layer's lit segments (bool (N,)).
     :param lit_form: each lit run starts from x = 0 (the lit-segment form).
     """
-    mask = np.asarray(mask, dtype=bool)
-    if not mask.any():
-        return None
-    reset = run_starts(mask) if lit_form else None
-    pred = simulate_affine(A, B, c, power, reset)[:, 0]
-    sens = simulate_affine(A, np.zeros(2), np.array([1.0, 0.0]), power, reset)[:, 0]
-    s, r = sens[mask], (np.asarray(depth, dtype=float) - pred)[mask]
-    den = float(s @ s)
-    return float(s @ r) / den if den > 0.0 else None
+    value, ok = bias_ls(np.ascontiguousarray(A, dtype=np.float64),
+                        np.ascontiguousarray(B, dtype=np.float64),
+                        np.ascontiguousarray(c, dtype=np.float64),
+                        np.ascontiguousarray(power, dtype=np.float64),
+                        np.ascontiguousarray(depth, dtype=np.float64),
+                        np.ascontiguousarray(mask, dtype=np.bool_), bool(lit_form))
+    return float(value) if ok else None
 
 
 # --------------------------------------------------------------------------- fitting

@@ -53,8 +53,6 @@ def compare(agents: Mapping[str, Any], geometry: str = "brick", seed: int = 0,
     out = {}
     for label, agent in agents.items():
         env = make_env(geometry, **overrides)
-        if hasattr(agent, "reset"):
-            agent.reset()
         out[label] = run_episode(env, agent, seed=seed, label=label, progress=progress)
         env.close()
     return out
@@ -189,17 +187,14 @@ hence a new agent, not the one built before. An MPC is built for each print's en
 
 
 def _agent_for(spec: str, digest: str | None, env: gym.Env) -> Any:
-    """The agent of ``spec`` for a print on ``env``, reset (``digest``: the
-    :func:`agent_digest` of ``spec``, computed if None and needed)."""
+    """The agent of ``spec`` for a print on ``env`` (``digest``: the :func:`agent_digest`
+    of ``spec``, computed if None and needed); :func:`run_episode` resets it."""
     if _parse_spec(spec)[0] in _MODEL_NAMES:
         return make_agent(spec, env)  # built for the print's env (its plant's model)
     digest = agent_digest(spec) if digest is None else digest
     if (spec, digest) not in _AGENT_CACHE:
         _AGENT_CACHE[(spec, digest)] = make_agent(spec)
-    agent = _AGENT_CACHE[(spec, digest)]
-    if hasattr(agent, "reset"):
-        agent.reset()
-    return agent
+    return _AGENT_CACHE[(spec, digest)]
 
 
 def run_print(spec: str, geometry: str, env_kwargs: Mapping[str, Any], seed: int,
@@ -392,6 +387,15 @@ DEFAULT_FIDELITIES: dict[str, dict[str, Any]] = {"thermal dx=7um": {"fidelity": 
                                                                      "dx": 7e-6}}
 """The default plant, the one every agent is judged on."""
 
+MISMATCHES: dict[str, dict[str, float]] = {
+    "absorptivity 0.24": {"absorptivity": 0.24},
+    "absorptivity 0.30": {"absorptivity": 0.30},
+    "layer thickness 20 um": {"layer_thickness": 20e-6},
+    "layer thickness 30 um": {"layer_thickness": 30e-6}}
+"""The mismatched plants of the controller study (``gym.make`` overrides over the
+default plant): the shipped model was identified at absorptivity 0.27 and 25 um
+layers (docs/control.md)."""
+
 
 _PACKAGES = ("lpbf_env", "agents")
 _EPISODE_FORMAT = "lpbf-gym evaluation print v3"
@@ -534,8 +538,16 @@ def evaluate_agents(agents: Mapping[str, str], geometries: Sequence[str] = ("bri
             for label, spec in agents.items() for s in seeds]
     episodes = run_prints(jobs, processes=processes, out=out, progress=progress,
                           backend=backend, address=address)
-    return {"episodes": episodes, "summary": summarize(episodes, layers), "layers": list(layers),
-            "seeds": [int(s) for s in seeds],
+    return {"episodes": episodes, "layers": list(layers), "seeds": [int(s) for s in seeds],
+            **score(episodes, layers)}
+
+
+def score(episodes: Sequence[Mapping[str, Any]], layers: tuple[int, int] = (3, 10)
+          ) -> dict[str, Any]:
+    """Everything the protocol says of a set of prints: ``summary`` (:func:`summarize`),
+    ``aggregation``, ``comparisons`` (:func:`agents.protocol.compare_arms`) and
+    ``floors`` (:func:`floors`)."""
+    return {"summary": summarize(episodes, layers),
             "aggregation": protocol.AGGREGATION.format(lo=layers[0], hi=layers[1]),
             "comparisons": protocol.compare_arms(episodes, layers),
             "floors": floors(episodes, layers)}

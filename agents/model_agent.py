@@ -287,6 +287,11 @@ class ModelAgent(BaseAgent):
         self._update_estimate(info)
         return theta, mask
 
+    def _clamped(self, theta: float) -> bool:
+        """theta (K) lies outside the model's knots (its edge model is used)."""
+        th = self._knots[0]
+        return bool(theta < th[0] or theta > th[-1])
+
     def _finish(self, rec: dict[str, Any], theta: float, mask: np.ndarray) -> None:
         self._pending = {"theta": theta, "mask": mask, "layer": self._layer}
         self._layer += 1

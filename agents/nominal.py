@@ -34,9 +34,8 @@ class NominalAgent(ModelAgent):
         theta, mask = self._begin(observation, info)
         p = self.nominal_power(theta)
         u = np.where(mask, p, 0.0)
-        th = self.model.thetas
         self._finish({"theta": theta, "power": u, "disturbance": self.disturbance,
-                      "clamped": bool(theta < th[0] or theta > th[-1]),
+                      "clamped": self._clamped(theta),
                       "n_on": int(mask.sum())}, theta, mask)
         return u.copy()
 

@@ -124,6 +124,20 @@ def paired(a: Sequence[float], b: Sequence[float], n_boot: int = N_BOOT, seed: i
             "a_below_b": float(np.mean(x < y)), "n": int(x.size)}
 
 
+def detrend(x: np.ndarray) -> tuple[np.ndarray, int, float]:
+    """(residual, degrees of freedom, lag-1 autocorrelation) of a sequence about its
+    least-squares quadratic in the index (a line for three points or fewer); the
+    autocorrelation is near -1 for a period-2 alternation, NaN if it is undefined."""
+    x = np.asarray(x, dtype=float)
+    n = x.size
+    k = np.arange(n, dtype=float)
+    deg = min(2, n - 1)
+    resid = x - np.polyval(np.polyfit(k, x, deg), k)
+    ss = float(np.sum(resid**2))
+    lag1 = float(np.sum(resid[1:] * resid[:-1]) / ss) if n > 2 and ss > 0.0 else float("nan")
+    return resid, max(n - (deg + 1), 1), lag1
+
+
 def floor(depths: Sequence[np.ndarray], powers: Sequence[np.ndarray], target: float,
           layers: tuple[int, int] = (3, 10), n_boot: int = N_BOOT, seed: int = 0
           ) -> dict[str, Any]:
@@ -162,16 +176,9 @@ def floor(depths: Sequence[np.ndarray], powers: Sequence[np.ndarray], target: fl
     dev_seg = (seg - seg.mean(axis=0))[:, lit]                  # (S, lit samples)
     per_seed_seg = corr * np.sqrt(np.mean(dev_seg**2, axis=1))
     mean_err = lay.mean(axis=0) - target
-    n = mean_err.size
-    k = np.arange(n, dtype=float)
-    deg = min(2, n - 1)
-    resid = mean_err - np.polyval(np.polyfit(k, mean_err, deg), k)
-    dof = max(n - (deg + 1), 1)
+    resid, dof, lag1 = detrend(mean_err)
     noise = float(np.mean(lay.var(axis=0, ddof=1))) / n_seeds
     pattern = math.sqrt(max(0.0, float(np.sum(resid**2)) / dof - noise))
-    # lag-1 autocorrelation of that residual: near -1 for a period-2 alternation
-    lag1 = (float(np.sum(resid[1:] * resid[:-1]) / np.sum(resid**2))
-            if n > 2 and np.sum(resid**2) > 0.0 else float("nan"))
 
     def level(x, s):
         b = bootstrap_mean(x, n_boot, seed + s)
@@ -225,5 +232,5 @@ def compare_arms(episodes: Sequence[Mapping[str, Any]], layers: tuple[int, int],
     return out
 
 
-__all__ = ["AGGREGATION", "LEVEL", "N_BOOT", "bootstrap_mean", "compare_arms", "floor",
-           "paired", "print_scores", "score_table", "window_rows"]
+__all__ = ["AGGREGATION", "LEVEL", "N_BOOT", "bootstrap_mean", "compare_arms", "detrend",
+           "floor", "paired", "print_scores", "score_table", "window_rows"]

@@ -500,9 +500,22 @@ def test_compiled_model_pieces_match_the_reference(model):
         for lit in (True, False):
             ref = simulate_affine(A, B, c, u, run_starts(mask) if lit else None)[:, 0]
             np.testing.assert_allclose(depth_run(A, B, c, u, mask, lit), ref, rtol=1e-12)
+            # the bias's least squares written out: the depth response to a unit bias on
+            # the depth equation, against the residual on the lit segments
+            reset = run_starts(mask) if lit else None
+            sens = simulate_affine(A, np.zeros(2), np.array([1.0, 0.0]), u, reset)[:, 0]
+            want = np.linalg.lstsq(sens[mask, None], (d - ref)[mask], rcond=None)[0][0]
             got, ok = bias_ls(A, B, c, u, d, mask, lit)
-            assert ok and got == pytest.approx(bias_measurement(A, B, c, u, d, mask, lit),
-                                               rel=1e-10)
+            assert ok and got == pytest.approx(want, rel=1e-10)
+            assert bias_measurement(A, B, c, u, d, mask, lit) == got
+        assert bias_measurement(A, B, c, u, d, np.zeros(N, dtype=bool)) is None
+        from agents.lpv.fast import free_run_layers
+        dd, ll = free_run_layers(model.thetas, model.A, model.B, model.c, np.array([theta]),
+                                 u[None, :], mask[None, :])
+        full = simulate_affine(A, B, c, u, run_starts(mask))
+        np.testing.assert_allclose(dd[0][mask], full[mask, 0], rtol=1e-12)
+        np.testing.assert_allclose(ll[0][mask], full[mask, 1], rtol=1e-12)
+        assert np.all(dd[0][~mask] == 0.0)
 
 
 # --------------------------------------------------------------------------- env coupling

@@ -3,8 +3,9 @@ theta, the lit-run simulation and the least-squares bias of a printed layer.
 
 Plain functions over arrays (Numba, cached): the agents call them from ``act``,
 where a few microseconds of NumPy overhead per call would be most of the time.
-They compute what :meth:`agents.lpv.LPVModel.at`, :func:`agents.lpv.simulate_affine`
-and :func:`agents.estimation.bias_measurement` compute (tests hold them equal).
+They compute what :meth:`agents.lpv.LPVModel.at` and :func:`agents.lpv.simulate_affine`
+compute (tests hold them equal); :func:`bias_ls` is the bias measurement of
+:mod:`agents.estimation`.
 """
 
 from __future__ import annotations
@@ -39,11 +40,12 @@ def model_at(thetas, As, Bs, cs, theta):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def depth_run(A, B, c, power, mask, lit_form):  # pragma: no cover - compiled
-    """Model depth at the end of every segment (m, (N,)) under ``power`` (W), from x = 0;
-    with ``lit_form`` every lit run of ``mask`` restarts from x = 0."""
+def run_states(A, B, c, power, mask, lit_form):  # pragma: no cover - compiled
+    """Model depth and length at the end of every segment (m, each (N,)) under ``power``
+    (W), from x = 0; with ``lit_form`` every lit run of ``mask`` restarts from x = 0."""
     n = power.shape[0]
-    out = np.empty(n)
+    depth = np.empty(n)
+    length = np.empty(n)
     d = 0.0
     ell = 0.0
     for i in range(n):
@@ -53,8 +55,15 @@ def depth_run(A, B, c, power, mask, lit_form):  # pragma: no cover - compiled
         nd = A[0, 0] * d + A[0, 1] * ell + B[0] * power[i] + c[0]
         ell = A[1, 0] * d + A[1, 1] * ell + B[1] * power[i] + c[1]
         d = nd
-        out[i] = d
-    return out
+        depth[i] = d
+        length[i] = ell
+    return depth, length
+
+
+@njit(cache=True)
+def depth_run(A, B, c, power, mask, lit_form):  # pragma: no cover - compiled
+    """The depth of :func:`run_states`, m, (N,)."""
+    return run_states(A, B, c, power, mask, lit_form)[0]
 
 
 @njit(cache=True)
@@ -64,28 +73,14 @@ def bias_ls(A, B, c, power, depth, mask, lit_form):  # pragma: no cover - compil
 
     delta = sum s_i r_i / sum s_i^2, r the measured minus the predicted depth, s the
     depth response to a unit bias (the model with B = 0, c = [1, 0])."""
-    n = power.shape[0]
-    d = 0.0
-    ell = 0.0
-    s0 = 0.0
-    s1 = 0.0
+    pred = depth_run(A, B, c, power, mask, lit_form)
+    sens = depth_run(A, np.zeros(2), np.array([1.0, 0.0]), power, mask, lit_form)
     num = 0.0
     den = 0.0
-    for i in range(n):
-        if lit_form and mask[i] and (i == 0 or not mask[i - 1]):
-            d = 0.0
-            ell = 0.0
-            s0 = 0.0
-            s1 = 0.0
-        nd = A[0, 0] * d + A[0, 1] * ell + B[0] * power[i] + c[0]
-        ell = A[1, 0] * d + A[1, 1] * ell + B[1] * power[i] + c[1]
-        d = nd
-        ns0 = A[0, 0] * s0 + A[0, 1] * s1 + 1.0
-        s1 = A[1, 0] * s0 + A[1, 1] * s1
-        s0 = ns0
+    for i in range(power.shape[0]):
         if mask[i]:
-            num += s0 * (depth[i] - d)
-            den += s0 * s0
+            num += sens[i] * (depth[i] - pred[i])
+            den += sens[i] * sens[i]
     if den > 0.0:
         return num / den, True
     return 0.0, False
@@ -108,17 +103,9 @@ def free_run_layers(thetas, As, Bs, cs, theta, power, mask):  # pragma: no cover
     length = np.zeros((n_rows, n))
     for k in range(n_rows):
         A, B, c, _ = model_at(thetas, As, Bs, cs, theta[k])
-        d = 0.0
-        ell = 0.0
+        d, ell = run_states(A, B, c, power[k], mask[k], True)
         for i in range(n):
-            if not mask[k, i]:
-                continue
-            if i == 0 or not mask[k, i - 1]:
-                d = 0.0
-                ell = 0.0
-            nd = A[0, 0] * d + A[0, 1] * ell + B[0] * power[k, i] + c[0]
-            ell = A[1, 0] * d + A[1, 1] * ell + B[1] * power[k, i] + c[1]
-            d = nd
-            depth[k, i] = d
-            length[k, i] = ell
+            if mask[k, i]:
+                depth[k, i] = d[i]
+                length[k, i] = ell[i]
     return depth, length

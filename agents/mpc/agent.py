@@ -42,7 +42,7 @@ from agents.estimation import BiasNoise
 from agents.lpv import LPVModel, run_starts, simulate_affine
 from agents.model_agent import ModelAgent, load_model
 from agents.mpc.cvxpy_form import build_problem, solve_problem
-from agents.mpc.qp import FAST_DEFAULTS, FAST_STATUS, condensed, plan_layer, solve_condensed
+from agents.mpc.qp import FAST_DEFAULTS, FAST_STATUS, condensed, plan_layer
 from lpbf_env.config import ControlWeights
 from lpbf_env.env import cost_terms
 
@@ -218,8 +218,7 @@ class LPVMPCAgent(ModelAgent):
             rec["cost"] = self._cost_from_depth(x[:, 0], u, mask)
         else:
             self._last_good = u
-        th = self._knots[0]
-        rec["clamped"] = bool(theta < th[0] or theta > th[-1])
+        rec["clamped"] = self._clamped(theta)
         rec["power"] = u
         self._finish(rec, theta, mask)
         return u.copy()
@@ -300,10 +299,6 @@ class LPVMPCAgent(ModelAgent):
     def _warm_up_fast(self) -> None:
         # Compile (or load from the Numba cache) now rather than inside the first layer.
         n = self.horizon
-        A = np.array([[0.5, 0.0], [0.0, 0.5]])
-        for lit in (None, np.ones(n, dtype=bool)):
-            solve_condensed(A, np.array([0.1, 0.1]), np.array([0.1, 0.1]), 1.0, 1.0, 0.1,
-                            np.zeros(n), np.ones(n), np.zeros(n), lit=lit)
         for lit_form in (True, False):
             self._solve_fast(float(self.model.thetas[0]), 0.0, np.ones(n, dtype=bool), False,
                              lit_form=lit_form, keep=False)

@@ -286,11 +286,7 @@ def solve_condensed(
         paper's form (the i = 0 term and every off segment charged).
     :return: (v, status code, iterations, objective value).
     """
-    n = lo.shape[0]
-    if lit is None:
-        H, f, const = _condense(A, bv, cv, dinv, q, r, n)
-    else:
-        H, f, const = _condense_lit(A, bv, cv, dinv, q, r, np.asarray(lit, dtype=np.bool_))
+    H, f, const = condensed(A, bv, cv, dinv, q, r, lo.shape[0], lit)
     v, status, it = _box_qp(H, f, lo, hi, np.array(x0, dtype=np.float64), max_iter, tol)
     obj = float(0.5 * v @ H @ v + f @ v + const)
     return v, int(status), int(it), obj

@@ -42,6 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.evaluate import (
+    DEFAULT_FIDELITIES,
+    MISMATCHES,
     evaluate_agents,
     markdown_comparisons,
     markdown_table,
@@ -56,13 +58,6 @@ LABELS = {"mpc": "LPV-MPC", "mpc-fast": "LPV-MPC", "mpc-daqp": "LPV-MPC (DAQP)",
           "mpc-cvxpy": "LPV-MPC (CVXPY)", "mpc-paper": "LPV-MPC, paper (no estimator)",
           "nominal": "nominal", "rl": "RL (shipped)"}
 
-NOMINAL_PLANT = {"thermal dx=7um": {"fidelity": "thermal", "dx": 7e-6}}
-MISMATCHES = {"absorptivity 0.24": {"absorptivity": 0.24},
-              "absorptivity 0.30": {"absorptivity": 0.30},
-              "layer thickness 20 um": {"layer_thickness": 20e-6},
-              "layer thickness 30 um": {"layer_thickness": 30e-6}}
-"""The mismatched plants of the controller study: the model was identified at
-absorptivity 0.27 and 25 um layers."""
 
 PRESETS: dict[str, list[dict]] = {
     "controllers": [
@@ -71,13 +66,13 @@ PRESETS: dict[str, list[dict]] = {
                     "LPV-MPC, paper (no estimator)": "mpc-paper", "LPV-MPC": "mpc",
                     "RL (shipped)": "rl"},
          "geometries": ["brick", "overhang"], "seeds": list(range(10)),
-         "fidelities": NOMINAL_PLANT},
+         "fidelities": DEFAULT_FIDELITIES},
         {"name": "mismatch",
          "agents": {"nominal": "nominal", "LPV-MPC, paper (no estimator)": "mpc-paper",
                     "LPV-MPC": "mpc"},
          "geometries": ["brick"], "seeds": list(range(10)),
-         "fidelities": {**NOMINAL_PLANT,
-                        **{k: {**NOMINAL_PLANT["thermal dx=7um"], **v}
+         "fidelities": {**DEFAULT_FIDELITIES,
+                        **{k: {**DEFAULT_FIDELITIES["thermal dx=7um"], **v}
                            for k, v in MISMATCHES.items()}}},
     ],
 }
@@ -241,15 +236,10 @@ def write_results(res: dict, out: Path, name: str = "") -> list[Path]:
 def rescore(path: Path, out: Path, name: str = "") -> list[Path]:
     """Tables and figures of a written ``evaluation.json``, scored again with this
     version's protocol (its prints are kept in the file): no print runs."""
-    from agents.evaluate import floors, summarize
-    from agents.protocol import AGGREGATION, compare_arms
+    from agents.evaluate import score
 
     res = json.loads(Path(path).read_text())
-    layers = tuple(res["layers"])
-    res.update(summary=summarize(res["episodes"], layers),
-               comparisons=compare_arms(res["episodes"], layers),
-               floors=floors(res["episodes"], layers),
-               aggregation=AGGREGATION.format(lo=layers[0], hi=layers[1]))
+    res.update(score(res["episodes"], tuple(res["layers"])))
     return write_results(res, out, name)
 
 

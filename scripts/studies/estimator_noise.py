@@ -36,15 +36,10 @@ from pathlib import Path
 import numpy as np
 
 from agents.estimation import bias_measurement, fit_bias_noise
+from agents.evaluate import MISMATCHES
 from agents.lpv import LPVModel
 from agents.lpv.identification import IdentificationData, generate_dataset
 from lpbf_env.io import atomic_write
-
-MISMATCHES = {"absorptivity 0.24": {"absorptivity": 0.24},
-              "absorptivity 0.30": {"absorptivity": 0.30},
-              "layer thickness 20 um": {"layer_thickness": 20e-6},
-              "layer thickness 30 um": {"layer_thickness": 30e-6}}
-"""The mismatched plants of the controller study (docs/control.md)."""
 
 
 def bias_sequences(model: LPVModel, data: IdentificationData) -> list[np.ndarray]:

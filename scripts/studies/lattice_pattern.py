@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.evaluate import evaluate_agents, floors
+from agents.protocol import detrend
 
 PLANTS = {
     "dx 7 um, t 25 um": {"dx": 7e-6, "layer_thickness": 25e-6},
@@ -38,10 +39,8 @@ PLANTS = {
 def detrended(layer_means: np.ndarray, first: int = 2, last: int = 10) -> tuple[float, float]:
     """(RMS, lag-1 autocorrelation) of the seed mean of ``layer_means`` (seeds, layers; m)
     over layers ``first``-``last`` (1-based) minus a quadratic in the layer index."""
-    m = np.asarray(layer_means, dtype=float).mean(axis=0)[first - 1:last]
-    k = np.arange(m.size, dtype=float)
-    r = m - np.polyval(np.polyfit(k, m, 2), k)
-    return float(np.sqrt(np.mean(r**2))), float(np.sum(r[1:] * r[:-1]) / np.sum(r**2))
+    resid, _, lag1 = detrend(np.asarray(layer_means, dtype=float).mean(axis=0)[first - 1:last])
+    return float(np.sqrt(np.mean(resid**2))), lag1
 
 
 def main() -> None:
