@@ -159,6 +159,8 @@ def make_agent(spec: str, env: gym.Env | None = None) -> Any:
         return agent
     if name == "open-loop":
         return OpenLoopAgent(float(arg) if arg else 125.0)
+    if env is not None:  # a residual policy's base agent is built for the env
+        return RLAgent.from_env(env, arg or None, trusted=False)
     return RLAgent(arg or None, trusted=False)  # pickle-free files only, never model.zip
 
 

@@ -99,6 +99,37 @@ def bootstrap_mean(values: Sequence[float], n_boot: int = N_BOOT, seed: int = 0
             "hi": float(np.quantile(means, 1.0 - a)), "n": int(x.size)}
 
 
+def iqm(values: Sequence[float]) -> float:
+    """Interquartile mean: the 25 % trimmed mean of ``values`` (``scipy.stats.trim_mean``,
+    which rliable uses too: floor(n / 4) values cut from each end, none weighted
+    fractionally; with 5 runs, the mean of the middle 3)."""
+    from scipy.stats import trim_mean
+
+    x = np.asarray(values, dtype=float)
+    return float(trim_mean(x[np.isfinite(x)], 0.25)) if np.isfinite(x).any() else float("nan")
+
+
+def bootstrap_iqm(values: Sequence[float], n_boot: int = N_BOOT, seed: int = 0
+                  ) -> dict[str, Any]:
+    """:func:`iqm` of ``values`` (one per training run) with its percentile bootstrap
+    interval over runs (the aggregate of the RL baselines, docs/rl.md). A run without
+    a finite score is left out and counted in ``n_dropped``. With a handful of runs the
+    percentile interval is coarse and covers less than its nominal 95 %."""
+    x = np.asarray(values, dtype=float)
+    dropped = int(np.count_nonzero(~np.isfinite(x)))
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"iqm": float("nan"), "lo": float("nan"), "hi": float("nan"), "n": 0,
+                "n_dropped": dropped}
+    from scipy.stats import trim_mean
+
+    idx = _rng(seed).integers(0, x.size, size=(n_boot, x.size))
+    boots = trim_mean(x[idx], 0.25, axis=1)
+    a = (1.0 - LEVEL) / 2.0
+    return {"iqm": iqm(x), "lo": float(np.quantile(boots, a)),
+            "hi": float(np.quantile(boots, 1.0 - a)), "n": int(x.size), "n_dropped": dropped}
+
+
 def paired(a: Sequence[float], b: Sequence[float], n_boot: int = N_BOOT, seed: int = 0
            ) -> dict[str, Any]:
     """Paired comparison of two arms on the same seeds (``a[i]``, ``b[i]``: seed i):

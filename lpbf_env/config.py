@@ -47,8 +47,10 @@ STEFAN_BOLTZMANN = 5.670374419e-8
 MELT_POOL_MEASURES = ("liquidus", "box")
 """Melt pool depth/length measures the plant reports (see :mod:`lpbf_env.sph.melt_pool`)."""
 
-FIDELITIES = ("thermal", "thermofluid")
-"""Fidelities of the plant (``gym.make(..., fidelity=...)``; docs/plant.md, docs/thermofluid.md)."""
+FIDELITIES = ("thermal", "thermofluid", "surrogate")
+"""Fidelities of the plant (``gym.make(..., fidelity=...)``; docs/plant.md,
+docs/thermofluid.md; ``"surrogate"``: the fitted layer model of :mod:`lpbf_env.surrogate`,
+docs/rl.md)."""
 
 POWDER_MODELS = ("packing", "rainfall")
 """Powder layer models (``PowderConfig.model``; ``gym.make(..., powder="rainfall")``)."""

@@ -14,7 +14,7 @@ from .budget import WorkLimits, resolve_limits
 from .budget import check as check_work
 from .config import ControlWeights, PlantConfig, make_config
 from .geometry import Geometry, make_geometry
-from .sph.fidelity import make_plant
+from .sph.fidelity import DRIVERS, make_plant
 from .sph.stability import T_CAP
 from .sph.thermal_plant import LayerResult, real_array
 from .versions import plant_version
@@ -171,6 +171,9 @@ class LPBFLayerEnv(gym.Env):
     within scan and cooling: conduction, flow, rebinning, segment_measures) and the
     Numba ``threads`` used, a :class:`Timings` mapping (always equal to another, being
     measurements of the machine);
+    ``fidelity="surrogate"`` leaves out what it does not model
+    (:data:`lpbf_env.surrogate.UNMODELLED`: the box measure, peak temperature, fusion,
+    end-of-scan temperature, energy balance and trace);
     ``plant_version``: the version of the plant that computed the layer
     (:mod:`lpbf_env.versions`; also in ``reset``'s info); ``energy_balance``: J/m
     (laser_input, laser_expected, beam_off_part, surface_losses, base_plate,
@@ -191,6 +194,9 @@ class LPBFLayerEnv(gym.Env):
     configuration past one is refused with a ``ValueError`` naming the fields, see
     :mod:`lpbf_env.budget`); a degenerate scene warns with
     :class:`lpbf_env.budget.DegenerateSceneWarning`.
+    ``fidelity="surrogate"``: no particles, the fitted layer model of
+    :mod:`lpbf_env.surrogate` (microseconds a layer, for training; no checkpoints, VTK
+    or rendering; the quantities it does not model are NaN in the info).
     ``threads="auto"`` (default) or a count: the Numba threads of the plant's kernels;
     ``"auto"`` measures the cores other processes keep busy and uses the free ones
     (one thread in a vector env's or sweep's worker process), see
@@ -219,9 +225,18 @@ class LPBFLayerEnv(gym.Env):
         # the work a layer implies is bounded (lpbf_env.budget) before the geometry's
         # masks or any particle are built
         self.limits = resolve_limits(limits)
-        check_work(self.cfg, self.limits, warn=False)
+        particles = DRIVERS[self.cfg.fidelity].has_particles
+        if particles:  # the surrogate does no particle work
+            check_work(self.cfg, self.limits, warn=False)
+        else:
+            self.metadata = {**self.metadata, "render_modes": []}  # nothing to draw
+            if vtk_dir is not None or render_mode is not None:
+                raise ValueError(f"fidelity={self.cfg.fidelity!r} has no particles: vtk_dir "
+                                 "and render_mode need a particle plant ('thermal', "
+                                 "'thermofluid')")
         self.geometry = make_geometry(p.geometry, p.n_layers, p.n_controls)
         self.plant = make_plant(self.cfg, self.geometry, self.limits, threads)
+        self._threads = threads
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}; supported: "
                              f"{self.metadata['render_modes']}")
@@ -245,7 +260,7 @@ class LPBFLayerEnv(gym.Env):
         return self._obs(theta), info
 
     def step(self, action):
-        if self.plant.particles is None:
+        if not self.plant.ready:
             raise RuntimeError("call reset() before step()")
         if self.plant.done:
             raise RuntimeError("the part is finished (terminated); call reset()")
@@ -296,6 +311,8 @@ class LPBFLayerEnv(gym.Env):
             "reward_terms": {"tracking": tracking, "smoothness": smooth},
             "plant_version": self.plant_version,
         }
+        for key in self.plant.unmodelled:  # what this fidelity does not compute
+            del info[key]
         return self._obs(result.theta_next), reward, terminated, False, info
 
     def render(self):
@@ -314,6 +331,31 @@ class LPBFLayerEnv(gym.Env):
             raise RuntimeError("plant returned a non-finite surface temperature")
         return np.array([np.clip(theta, 0.0, T_CAP)], dtype=np.float32)
 
+    def reconfigure(self, **overrides: Any) -> None:
+        """Rebuild the plant with fields of the configuration changed (the keywords of
+        ``gym.make``, e.g. ``absorptivity=0.3``, ``layer_thickness=20e-6``, ``geometry=``
+        a name or a bool (n_layers, N) mask); call ``reset`` next. The fidelity, N and
+        the power bounds (the spaces) stay; a change of them raises ``ValueError``.
+        Used by :class:`agents.rl.wrappers.DomainRandomization`."""
+        for key in ("fidelity", "n_controls", "power_min", "power_max", "n_layers"):
+            if key in overrides and overrides[key] != getattr(
+                    self.cfg if key == "fidelity" else self.cfg.process, key):
+                raise ValueError(f"reconfigure: {key} cannot change (make a new env)")
+        geom = overrides.get("geometry")
+        if geom is not None and not isinstance(geom, str):
+            shape = geom.masks.shape if isinstance(geom, Geometry) else np.shape(geom)
+            if int(shape[0]) != self.cfg.process.n_layers:
+                raise ValueError(f"reconfigure: geometry has {shape[0]} layers, the env "
+                                 f"prints {self.cfg.process.n_layers}")
+        cfg = make_config(self.cfg, **overrides)
+        if DRIVERS[cfg.fidelity].has_particles:
+            check_work(cfg, self.limits, warn=False)
+        p = cfg.process
+        geometry = make_geometry(p.geometry, p.n_layers, p.n_controls)
+        self.plant = make_plant(cfg, geometry, self.limits, self._threads)
+        self.cfg, self.geometry = cfg, geometry
+        self.last_result = None
+
     # ---------------------------------------------------------- checkpoints
     def save_checkpoint(self, path) -> None:
         """Write the state of the print (after ``reset`` or any layer) to ``path``.
@@ -325,6 +367,7 @@ class LPBFLayerEnv(gym.Env):
         """
         from . import checkpoint
 
+        self._check_checkpointable()
         arrays, plant_state = self.plant.get_state()
         try:  # what is written must load: the same checks as a restore
             checkpoint.validate_plant_state(arrays, plant_state, self.cfg)
@@ -354,6 +397,7 @@ class LPBFLayerEnv(gym.Env):
         """
         from . import checkpoint
 
+        self._check_checkpointable()
         arrays, meta = checkpoint.load(path)
         checkpoint.check_config(meta["config"], self.cfg, path)
         try:  # every entry checked against the schema before anything changes
@@ -369,6 +413,12 @@ class LPBFLayerEnv(gym.Env):
             warnings.warn(f"{path}: saved by plant version {meta['plant_version']!r}, this "
                           f"env runs {self.plant_version!r}; the print continues on the "
                           "current plant", UserWarning, stacklevel=2)
+
+    def _check_checkpointable(self) -> None:
+        if not self.plant.has_particles:
+            # its whole state is (seed, layer): replaying a print takes milliseconds
+            raise ValueError(f"fidelity={self.cfg.fidelity!r} keeps no checkpoints: replay "
+                             "the print from its seed and actions (a layer takes microseconds)")
 
     # ----------------------------------------------------------- VTK export
     def _vtk_setup(self, vtk_dir, vtk_every) -> None:

@@ -29,6 +29,9 @@ class EpisodeRecord:
     def stack(self, key: str) -> np.ndarray:
         return np.array([info[key] for info in self.infos])
 
+    def _has(self, key: str) -> bool:
+        return bool(self.infos) and all(key in i for i in self.infos)
+
     @property
     def layer_time(self) -> float:
         """Scan plus cooling time of one layer, s."""
@@ -60,7 +63,9 @@ class EpisodeRecord:
             "mean_length_m": self.layer_mean("length").tolist(),
             "mean_power_W": self.layer_mean("power").tolist(),
             "theta_K": self.stack("theta").tolist(),
-            "surface_end_of_scan_K": self.stack("surface_temperature_end_of_scan").tolist(),
+            "surface_end_of_scan_K": (self.stack("surface_temperature_end_of_scan").tolist()
+                                      if self._has("surface_temperature_end_of_scan")
+                                      else None),
             "return": float(np.sum(self.rewards)),
             "wall_s": float(sum(i["timings"]["total"] for i in self.infos)),
         }
@@ -68,14 +73,16 @@ class EpisodeRecord:
     def save(self, path: str | os.PathLike) -> None:
         """Atomic ``.npz`` (no pickle) with a JSON metadata entry."""
         arrays = {k: self.stack(k) for k in ("depth", "length", "peak_temperature", "power",
-                                              "theta", "surface_temperature_end_of_scan")}
+                                              "theta", "surface_temperature_end_of_scan")
+                  if self._has(k)}  # a surrogate print has no peak temperature
         arrays["rewards"] = np.array(self.rewards)
         for i, info in enumerate(self.infos):
-            arrays[f"trace_{i}"] = info["trace"]
+            if "trace" in info:
+                arrays[f"trace_{i}"] = info["trace"]
         meta = {"label": self.label, "scan_time": self.scan_time,
                 "cooling_time": self.cooling_time,
                 "timings": [dict(i["timings"]) for i in self.infos],
-                "energy_balance": [i["energy_balance"] for i in self.infos]}
+                "energy_balance": [i.get("energy_balance") for i in self.infos]}
         arrays["metadata"] = np.array(json.dumps(meta))
         with atomic_write(path) as tmp, open(tmp, "wb") as fh:
             np.savez_compressed(fh, **arrays)

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 from .config import FIDELITIES
 
-PLANT_VERSIONS: dict[str, str] = {"thermal": "thermal-1", "thermofluid": "thermofluid-1"}
+PLANT_VERSIONS: dict[str, str] = {"thermal": "thermal-1", "thermofluid": "thermofluid-1",
+                                  "surrogate": "surrogate-1"}
 """Current version of each fidelity's plant."""
 
 REFERENCE_HASHES: dict[str, dict[str, str]] = {

@@ -55,11 +55,15 @@ def warm_kernels(
         fidelity and the powder model are read. Default: the default plant.
     :return: the (fidelity, powder model) pairs printed.
     """
-    from .sph.fidelity import make_plant
+    from .sph.fidelity import DRIVERS, make_plant
 
     variants = kernel_variants(configs)
     for fidelity, powder in variants:
-        plant = make_plant(make_config(fidelity=fidelity, powder=powder, **_SMALL))
+        if not DRIVERS[fidelity].has_particles:
+            # the surrogate runs the compiled LPV pieces: one default print compiles them
+            plant = make_plant(make_config(fidelity=fidelity, n_layers=1))
+        else:
+            plant = make_plant(make_config(fidelity=fidelity, powder=powder, **_SMALL))
         plant.reset(0)
         plant.print_layer(np.full(40, 125.0))
     return variants

@@ -37,7 +37,8 @@ def _assert_identical(a, b):
 # at least 3.5 dx: its tiny print is at dx = 10 um
 _CASES = ([("thermal", "packing", a) for a in (0, 2)] + [("thermal", "rainfall", 2)]
           + [("thermofluid", "rainfall", 2)])
-assert {c[0] for c in _CASES} == set(FIDELITIES)
+# every particle fidelity (the surrogate keeps no checkpoints: tests/test_surrogate.py)
+assert {c[0] for c in _CASES} == set(FIDELITIES) - {"surrogate"}
 _TINY = {"thermal": TINY, "thermofluid": {**TINY, "dx": 10e-6, "n_layers": 3,
                                           "max_episode_steps": 3}}
 

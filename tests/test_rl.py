@@ -26,7 +26,11 @@ TINY = {"dx": 18e-6, "n_layers": 2}
 
 def tiny_hyperparams(algo: str, n_envs: int = 1) -> dict:
     hp = load_hyperparams(f"agents/rl/hyperparams/{algo}.yml", "LPBF-Brick-v0")
-    hp.update(n_envs=n_envs, env_kwargs=dict(TINY))
+    # the plain form (knot powers over the bounds, theta and the layer index) on a tiny
+    # thermal plant; the shipped recipe's wrappers are tested in test_rl_recipe.py
+    hp.update(n_envs=n_envs, env_kwargs=dict(TINY), env_wrapper=[
+        {"agents.rl.wrappers.KnotPowerAction": {"n_knots": 2}},
+        {"agents.rl.wrappers.LayerObservation": {"mask_in_obs": False}}])
     if algo == "sac":
         hp.update(learning_starts=8, batch_size=16, gradient_steps=1)
     else:

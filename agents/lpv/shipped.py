@@ -42,6 +42,13 @@ def env_conditions(env: Any) -> dict[str, Any]:
         raise TypeError(f"{type(env).__name__} has no lpbf-gym configuration (cfg)")
     from lpbf_env.versions import plant_version
 
+    stands_for = getattr(getattr(base, "plant", None), "stands_for", None)
+    if stands_for is not None:  # a surrogate: the agents see the plant it stands for
+        return {"fidelity": stands_for["fidelity"], "dx": float(stands_for["dx"]),
+                "melt_pool_measure": stands_for["melt_pool_measure"],
+                "plant_version": stands_for["plant_version"],
+                "layer_thickness": float(cfg.process.layer_thickness),
+                "absorptivity": float(cfg.laser.absorptivity)}
     return {"fidelity": cfg.fidelity, "dx": float(cfg.resolution.dx),
             "melt_pool_measure": cfg.process.melt_pool_measure,
             "plant_version": plant_version(cfg.fidelity),

@@ -26,7 +26,14 @@ from agents.rl.policy_files import (
     _sb3_layers,
     load_normalization,
 )
-from agents.rl.wrappers import THETA_HIGH, knots_to_profile, layer_features
+from agents.rl.wrappers import (
+    THETA_HIGH,
+    control_features,
+    knots_to_profile,
+    layer_features,
+    nominal_base,
+    residual_profile,
+)
 from lpbf_env.config import ProcessConfig
 
 
@@ -85,7 +92,7 @@ class RLAgent(BaseAgent):
 
     def __init__(self, path: str | os.PathLike | None = None, *, n_controls: int | None = None,
                  power_min: float | None = None, power_max: float | None = None,
-                 trusted: bool = False):
+                 trusted: bool = False, base: BaseAgent | None = None):
         defaults = ProcessConfig()
         self.path = Path(path) if path is not None else DEFAULT_POLICY_DIR
         d = _policy_dir(self.path)
@@ -110,8 +117,7 @@ class RLAgent(BaseAgent):
         self.power_min, self.power_max = float(meta["power_min"]), float(meta["power_max"])
         self.n_knots = int(meta["n_knots"])
         self.n_layers = int(meta["n_layers"])
-        self.mask_in_obs = bool(meta.get("mask_in_obs", False))
-        self.layer_in_obs = bool(meta.get("layer_in_obs", True))
+        self._set_recipe(meta, base)
         self._mean = stats["mean"]
         self._std = np.sqrt(stats["var"] + stats["epsilon"])
         self._clip = stats["clip_obs"]
@@ -146,6 +152,54 @@ class RLAgent(BaseAgent):
                 self._layers.append((act, None, None))
         self.last: dict[str, Any] = {}
         self.history: list[dict[str, Any]] = []
+
+    def _set_recipe(self, meta: Mapping[str, Any], base: BaseAgent | None) -> None:
+        """The policy's input and output form from its metadata (see docs/rl.md)."""
+        self.mask_in_obs = bool(meta.get("mask_in_obs", False))
+        self.layer_in_obs = bool(meta.get("layer_in_obs", True))
+        self.features = str(meta.get("features", "layer"))
+        if self.features not in ("layer", "control"):
+            raise ValueError(f"policy {self.path}: metadata field 'features'="
+                             f"{self.features!r}; expected 'layer' or 'control'")
+        self.target_depth = float(meta.get("target_depth", ProcessConfig().target_depth))
+        span = meta.get("residual_span_W")
+        self.residual_span = None if span is None else _check_number("residual_span_W", span)
+        self.base = base
+        if self.residual_span is not None and self.base is None:
+            from agents.nominal import NominalAgent
+
+            # without an env: the default plant's nominal agent at the policy's target
+            self.base = NominalAgent(power_min=self.power_min, power_max=self.power_max,
+                                     target_depth=self.target_depth)
+
+    @classmethod
+    def from_env(cls, env: Any, path: str | os.PathLike | None = None,
+                 trusted: bool = False) -> RLAgent:
+        """The policy for ``env``: its N and bounds checked against the policy's, and a
+        residual policy's base agent (``nominal``) built for the env
+        (:meth:`agents.nominal.NominalAgent.from_env`)."""
+        p = env.unwrapped.cfg.process
+        agent = cls(path, n_controls=p.n_controls, power_min=p.power_min,
+                    power_max=p.power_max, trusted=trusted)
+        if agent.features == "control" and not np.isclose(agent.target_depth, p.target_depth):
+            raise ValueError(f"policy {agent.path} was trained for target_depth="
+                             f"{agent.target_depth} m, the env's is {p.target_depth} m")
+        if p.n_layers != agent.n_layers:
+            import warnings
+
+            warnings.warn(f"policy {agent.path} was trained on {agent.n_layers}-layer prints, "
+                          f"the env prints {p.n_layers}: its layer-index input leaves the "
+                          "range it saw", UserWarning, stacklevel=2)
+        if agent.residual_span is not None:
+            agent.base = nominal_base(env)
+        return agent
+
+    def reset(self) -> None:
+        """Forget the print (the base agent's estimate, the history)."""
+        if self.base is not None and hasattr(self.base, "reset"):
+            self.base.reset()
+        self.history = []
+        self.last = {}
 
     def normalize(self, features: np.ndarray) -> np.ndarray:
         """``clip((x - mean) / sqrt(var + eps), -clip, clip)`` as ``VecNormalize`` does."""
@@ -219,16 +273,36 @@ class RLAgent(BaseAgent):
     def act(self, observation: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
         t0 = time.perf_counter()
         mask = self.check_inputs(observation, info)
-        z = self.normalize(layer_features(observation, {**info, "next_mask": mask},
-                                          self.n_layers, self.mask_in_obs, self.layer_in_obs))
+        z = self.normalize(self.policy_input(observation, {**info, "next_mask": mask}))
         a = self.policy_action(z)
         if not np.all(np.isfinite(a)):  # finite weights can still overflow
             raise ValueError(f"policy {self.path} gave a non-finite action {a.tolist()}")
-        knots = self.power_min + 0.5 * (a + 1.0) * (self.power_max - self.power_min)
-        power = knots_to_profile(knots, mask)
+        power, knots = self.profile(a, observation, info, mask)
         self.last = {"solve_time_s": time.perf_counter() - t0, "power": power, "knots": knots}
         self.history.append(self.last)
         return power
+
+    def policy_input(self, observation: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
+        """The policy's input before normalisation (its metadata's ``features``)."""
+        if self.features == "control":
+            return np.clip(control_features(observation, info, self.n_layers,
+                                            self.target_depth, self.power_min,
+                                            self.power_max), -10.0, 10.0)
+        return layer_features(observation, info, self.n_layers, self.mask_in_obs,
+                              self.layer_in_obs)
+
+    def profile(self, a: np.ndarray, observation: np.ndarray, info: Mapping[str, Any],
+                mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(power W (N,), knots) of the policy's action ``a`` in [-1, 1]^K: K knot powers
+        over the bounds, or, for a residual policy, the base agent's power plus
+        ``residual_span_W`` times the knots."""
+        if self.residual_span is not None:
+            base = self.base.act(observation, info)
+            knots = self.residual_span * np.clip(a, -1.0, 1.0)
+            return residual_profile(base, a, mask, self.residual_span, self.power_min,
+                                    self.power_max), knots
+        knots = self.power_min + 0.5 * (a + 1.0) * (self.power_max - self.power_min)
+        return knots_to_profile(knots, mask), knots
 
     def __repr__(self) -> str:
         return f"RLAgent({str(self.path)!r}, algo={self.metadata.get('algo')})"

@@ -217,10 +217,22 @@ def _check_metadata(path: Path, meta: Mapping[str, Any]) -> None:
     for key in ("mask_in_obs", "layer_in_obs"):
         if key in meta and not isinstance(meta[key], bool):
             raise ValueError(f"{path}: metadata field {key!r} = {meta[key]!r} must be a bool")
+    if meta.get("features", "layer") not in ("layer", "control"):
+        raise ValueError(f"{path}: metadata field 'features' = {meta.get('features')!r}; "
+                         "expected 'layer' or 'control'")
+    for key in ("residual_span_W", "target_depth"):  # a span or a target of 0 is no policy
+        if meta.get(key) is not None and num(key, False, 0.0) <= 0.0:
+            raise ValueError(f"{path}: metadata field {key!r} = {meta[key]!r} must be above 0")
 
 
 def _obs_size(meta: Mapping[str, Any]) -> int:
-    """Size of the policy input: theta, the layer index, the mask (as the metadata says)."""
+    """Size of the policy input: theta, the layer index, the mask (as the metadata says),
+    or the control features (``features="control"``,
+    :data:`agents.rl.wrappers.CONTROL_FEATURES`)."""
+    if meta.get("features", "layer") == "control":
+        from agents.rl.wrappers import CONTROL_FEATURES
+
+        return len(CONTROL_FEATURES)
     return (1 + int(bool(meta.get("layer_in_obs", True)))
             + (int(meta["n_controls"]) if meta.get("mask_in_obs", False) else 0))
 

@@ -29,7 +29,6 @@ import gymnasium as gym
 import numpy as np
 
 import lpbf_env  # noqa: F401  (registers the envs)
-from agents.base import BaseAgent
 from agents.metrics import rms_depth_error
 from agents.rl.agent import RLAgent
 from agents.rl.policy_files import (
@@ -47,10 +46,20 @@ from agents.rl.policy_files import (
     load_normalization,
     save_policy,
 )
-from agents.rl.wrappers import KnotPowerAction, LayerObservation, knots_to_profile, layer_features
-from lpbf_env.config import ProcessConfig
+from agents.rl.wrappers import (
+    CONTROL_FEATURES,
+    ControlObservation,
+    DomainRandomization,
+    KnotPowerAction,
+    LayerMeanReward,
+    LayerObservation,
+    ResidualAction,
+    nominal_base,
+)
+from lpbf_env.config import ProcessConfig, make_config
 from lpbf_env.io import atomic_dir, atomic_write, read_npz
 from lpbf_env.rollout import run_episode
+from lpbf_env.versions import plant_version
 from lpbf_env.warmup import warm_kernels
 
 HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
@@ -59,8 +68,14 @@ HYPERPARAMS_DIR = Path(__file__).resolve().parent / "hyperparams"
 # Keys of an rl-zoo3 entry that are not keyword arguments of the SB3 algorithm.
 _ZOO_KEYS = ("n_envs", "n_timesteps", "policy", "normalize", "env_wrapper", "env_kwargs",
              "policy_kwargs")
-_WRAPPERS = {"agents.rl.wrappers.KnotPowerAction": "n_knots",
-             "agents.rl.wrappers.LayerObservation": "mask_in_obs"}
+_WRAPPERS = {"agents.rl.wrappers.KnotPowerAction": {"n_knots"},
+             "agents.rl.wrappers.LayerObservation": {"mask_in_obs", "layer_in_obs"},
+             "agents.rl.wrappers.ControlObservation": set(),
+             "agents.rl.wrappers.LayerMeanReward": {"rate"},
+             "agents.rl.wrappers.ResidualAction": {"n_knots", "span_W"},
+             "agents.rl.wrappers.DomainRandomization": {"absorptivity", "layer_thickness",
+                                                        "parts"}}
+"""The wrappers an rl-zoo3 entry may name, with the keyword arguments each takes."""
 
 
 # --------------------------------------------------------------------------- small helpers
@@ -128,7 +143,24 @@ def parse_hyperparams(hp: Mapping[str, Any]) -> dict[str, Any]:
         name, kwargs = (item, {}) if isinstance(item, str) else next(iter(item.items()))
         if name not in _WRAPPERS:
             raise ValueError(f"env_wrapper {name!r} is not supported; use {list(_WRAPPERS)}")
-        wrapper.update(kwargs or {})
+        kwargs = dict(kwargs or {})
+        bad = sorted(set(kwargs) - _WRAPPERS[name])
+        if bad:
+            raise ValueError(f"env_wrapper {name!r}: unknown arguments {bad}; it takes "
+                             f"{sorted(_WRAPPERS[name])}")
+        short = name.rsplit(".", 1)[1]
+        if short == "ControlObservation":
+            wrapper["features"] = "control"
+        elif short == "LayerMeanReward":
+            wrapper["reward_rate"] = float(kwargs.get("rate", 0.05))
+        elif short == "ResidualAction":
+            wrapper["n_knots"] = int(kwargs.get("n_knots", 2))
+            wrapper["residual_span_W"] = float(kwargs.get("span_W", 25.0))
+        elif short == "DomainRandomization":
+            wrapper["randomize"] = {k: (tuple(v) if isinstance(v, list) else v)
+                                    for k, v in kwargs.items()}
+        else:
+            wrapper.update(kwargs)
     algo_kwargs = {k: v for k, v in hp.items() if k not in _ZOO_KEYS}
     pk = hp.get("policy_kwargs")
     if pk:
@@ -143,11 +175,29 @@ def parse_hyperparams(hp: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def wrap_env(env: gym.Env, n_knots: int = 4, mask_in_obs: bool = False,
-             layer_in_obs: bool = True) -> gym.Env:
-    """``LayerObservation(RescaleAction(KnotPowerAction(env, n_knots), -1, 1))``."""
-    env = KnotPowerAction(env, n_knots=n_knots)
-    ones = np.ones(env.action_space.shape, dtype=np.float32)
-    env = gym.wrappers.RescaleAction(env, -ones, ones)
+             layer_in_obs: bool = True, features: str = "layer",
+             reward_rate: float | None = None, residual_span_W: float | None = None,
+             randomize: Mapping[str, Any] | None = None) -> gym.Env:
+    """The training env of a recipe (docs/rl.md), innermost first:
+    ``DomainRandomization`` (if ``randomize``, its keyword arguments), the action
+    (``ResidualAction`` on the nominal agent if ``residual_span_W``, else
+    ``RescaleAction(KnotPowerAction(n_knots), -1, 1)``), ``LayerMeanReward`` (if
+    ``reward_rate`` is not None) and the observation (``ControlObservation`` for
+    ``features="control"``, else ``LayerObservation``)."""
+    if randomize is not None:
+        env = DomainRandomization(env, **dict(randomize))
+    if residual_span_W is not None:
+        env = ResidualAction(env, n_knots=n_knots, span_W=residual_span_W)
+    else:
+        env = KnotPowerAction(env, n_knots=n_knots)
+        ones = np.ones(env.action_space.shape, dtype=np.float32)
+        env = gym.wrappers.RescaleAction(env, -ones, ones)
+    if reward_rate is not None:
+        env = LayerMeanReward(env, rate=reward_rate)
+    if features == "control":
+        return ControlObservation(env)
+    if features != "layer":
+        raise ValueError(f"features={features!r}; choose 'layer' or 'control'")
     return LayerObservation(env, mask_in_obs=mask_in_obs, layer_in_obs=layer_in_obs)
 
 
@@ -231,33 +281,39 @@ def _bounds_of(meta: Mapping[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- training
 
 
-def _frozen_agent(model, obs_rms, clip_obs: float, epsilon: float, n_knots: int,
-                  mask_in_obs: bool, n_layers: int, process: ProcessConfig,
-                  layer_in_obs: bool = True) -> _LiveAgent:
-    agent = _LiveAgent(model, np.array(obs_rms.mean), np.array(obs_rms.var), clip_obs, epsilon,
-                       n_knots, mask_in_obs, n_layers, process)
-    agent.layer_in_obs = layer_in_obs
-    return agent
+def _frozen_agent(model, obs_rms, clip_obs: float, epsilon: float, meta: Mapping[str, Any],
+                  env_kwargs: Mapping[str, Any]) -> _LiveAgent:
+    return _LiveAgent(model, np.array(obs_rms.mean), np.array(obs_rms.var), clip_obs, epsilon,
+                      meta)
 
 
-class _LiveAgent(BaseAgent):
-    """The policy being trained, with a snapshot of its normalisation, as an agent."""
+class _LiveAgent(RLAgent):
+    """The policy being trained, with a snapshot of its normalisation, as an agent: the
+    input and output of :class:`RLAgent` (one code path), the forward pass SB3's."""
 
-    def __init__(self, model, mean, var, clip_obs, epsilon, n_knots, mask_in_obs, n_layers,
-                 process: ProcessConfig):
-        self.model, self.mean, self.std = model, mean, np.sqrt(var + epsilon)
-        self.clip, self.n_knots, self.mask_in_obs, self.n_layers = (
-            clip_obs, n_knots, mask_in_obs, n_layers)
-        self.lo, self.hi = process.power_min, process.power_max
+    def __init__(self, model, mean, var, clip_obs, epsilon, meta: Mapping[str, Any]):
+        self.path = Path("<training>")
+        self.model, self._mean, self._std = model, mean, np.sqrt(var + epsilon)
+        self._clip = clip_obs
+        self.metadata = dict(meta)
+        self.n_controls = int(meta["n_controls"])
+        self.power_min, self.power_max = float(meta["power_min"]), float(meta["power_max"])
+        self.n_knots, self.n_layers = int(meta["n_knots"]), int(meta["n_layers"])
+        self._set_recipe(meta, None)
+        self.last, self.history = {}, []
 
-    def act(self, observation, info):
-        x = layer_features(observation, info, self.n_layers, self.mask_in_obs,
-                           getattr(self, "layer_in_obs", True))
-        z = np.clip((x - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
+    def policy_action(self, z: np.ndarray) -> np.ndarray:
         a, _ = self.model.predict(z, deterministic=True)
-        a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
-        return knots_to_profile(self.lo + 0.5 * (a + 1.0) * (self.hi - self.lo),
-                                np.asarray(info["next_mask"], dtype=bool))
+        return np.clip(np.asarray(a, dtype=np.float64).reshape(-1), -1.0, 1.0)
+
+
+def _evaluation_agent(model, venv, meta: Mapping[str, Any], env) -> _LiveAgent:
+    """The live policy for the evaluation print on ``env`` (a residual policy's base
+    built for that env)."""
+    agent = _frozen_agent(model, venv.obs_rms, venv.clip_obs, venv.epsilon, meta, {})
+    if agent.residual_span is not None:
+        agent.base = nominal_base(env)
+    return agent
 
 
 def _callbacks(out: Path, eval_env_id: str, eval_env_kwargs: Mapping[str, Any],
@@ -306,13 +362,10 @@ def _callbacks(out: Path, eval_env_id: str, eval_env_kwargs: Mapping[str, Any],
         def evaluate(self) -> None:
             venv = self.model.get_env()
             rms_env = venv.obs_rms
-            agent = _frozen_agent(self.model, rms_env, venv.clip_obs, venv.epsilon,
-                                  wrapper.get("n_knots", 4), wrapper.get("mask_in_obs", False),
-                                  process.n_layers, process,
-                                  wrapper.get("layer_in_obs", True))
             rms, rets = [], []
             for s in eval_seeds:
                 env = make_base_env(eval_env_id, eval_env_kwargs)
+                agent = _evaluation_agent(self.model, venv, save_meta(), env)
                 rec = run_episode(env, agent, seed=int(s), progress=False)
                 env.close()
                 rms.append(rms_depth_error(rec, process.target_depth, eval_layers))
@@ -378,7 +431,8 @@ def train(algo: str, hyperparams: Mapping[str, Any], out: str | os.PathLike,
           eval_seeds: Sequence[int] = (500, 501, 502), eval_freq: int = 500,
           eval_env_kwargs: Mapping[str, Any] | None = None, checkpoint_freq: int = 1000,
           eval_layers: tuple[int, int] = (3, 10), resume: bool = False,
-          progress: bool = True) -> dict[str, Any]:
+          progress: bool = True, init_from: str | os.PathLike | None = None
+          ) -> dict[str, Any]:
     """Train ``algo`` ("sac" or "ppo") with an rl-zoo3 entry; write the run to ``out``.
 
     ``out`` receives ``final/`` and ``best/`` (policy directories, see the module
@@ -393,6 +447,9 @@ def train(algo: str, hyperparams: Mapping[str, Any], out: str | os.PathLike,
     :param resume: continue from ``out/checkpoint`` if it exists. This reads the
         checkpoint's SB3 ``model.zip`` with SB3's loader, which unpickles it: resume
         only from a run directory you trust (your own).
+    :param init_from: fine-tune: start from the final policy of another run (its
+        directory; ``final/model.zip`` and its normalisation statistics) on this run's
+        plant, counting steps from 0. Unpickles that ``model.zip``: your own runs only.
     :return: the metadata of the final policy.
     """
     import torch
@@ -409,7 +466,9 @@ def train(algo: str, hyperparams: Mapping[str, Any], out: str | os.PathLike,
     total = int(n_timesteps) if n_timesteps is not None else hp["n_timesteps"]
     env_kwargs = hp["env_kwargs"]
     eval_kw = dict(eval_env_kwargs) if eval_env_kwargs is not None else dict(env_kwargs)
-    wrapper = {"n_knots": 4, "mask_in_obs": False, "layer_in_obs": True, **hp["wrapper"]}
+    wrapper = {"n_knots": 4, "mask_in_obs": False, "layer_in_obs": True, "features": "layer",
+               "reward_rate": None, "residual_span_W": None, "randomize": None,
+               **hp["wrapper"]}
     process = make_base_env(env_id, env_kwargs).unwrapped.cfg.process
     train_seed = 1000 * (int(seed) + 1)
     if set(int(s) for s in eval_seeds) & set(range(train_seed, train_seed + hp["n_envs"])):
@@ -420,18 +479,39 @@ def train(algo: str, hyperparams: Mapping[str, Any], out: str | os.PathLike,
     ckpt = out / "checkpoint"
     started = time.time()
     wall_before = 0.0
+    start = None
     if resume and (ckpt / MODEL_FILE).is_file():
-        stats = load_normalization(ckpt / NORM_FILE)  # checked: finite, var >= 0, ...
-        venv = VecNormalize(venv, **hp["normalize"])
+        start = ckpt
+    elif init_from is not None:
+        start = Path(init_from) / "final"
+        if not (start / MODEL_FILE).is_file():
+            raise FileNotFoundError(f"init_from: {start / MODEL_FILE} not found (keep "
+                                    "model.zip of the run to fine-tune)")
+    gamma = hp["algo_kwargs"].get("gamma", 0.99)
+    if start is not None:
+        stats = load_normalization(start / NORM_FILE)  # checked: finite, var >= 0, ...
+        # the return statistics are not saved: they restart, with the run's discount
+        venv = VecNormalize(venv, gamma=gamma, **hp["normalize"])
         venv.obs_rms.mean, venv.obs_rms.var = stats["mean"], stats["var"]
         venv.obs_rms.count = float(stats["count"])
-        model = cls.load(ckpt / MODEL_FILE, env=venv, device="cpu",
-                         tensorboard_log=str(out / "tb"))
+        # a fine-tune takes this entry's settings (learning_starts, n_steps, rates, ...):
+        # SB3 applies them before it builds the model; the network comes from the file
+        settings = ({} if start == ckpt else
+                    {k: v for k, v in hp["algo_kwargs"].items() if k != "policy_kwargs"})
+        if start != ckpt:
+            _check_finetune_budget(algo, settings, total)
+        model = cls.load(start / MODEL_FILE, env=venv, device="cpu",
+                         tensorboard_log=str(out / "tb"), **settings)
         wall_before = float(stats["metadata"].get("train_wall_s", 0.0))
+        if start != ckpt:  # a fine-tune counts its own steps; the source's wall time stays
+            model.num_timesteps = 0
     else:
-        venv = VecNormalize(venv, gamma=hp["algo_kwargs"].get("gamma", 0.99), **hp["normalize"])
+        venv = VecNormalize(venv, gamma=gamma, **hp["normalize"])
         model = cls(hp["policy"], venv, seed=int(seed), device="cpu", verbose=0,
                     tensorboard_log=str(out / "tb"), **hp["algo_kwargs"])
+    # SB3 seeds the envs with the model's seed (set_random_seed): give them back theirs,
+    # disjoint from the evaluation seeds
+    venv.seed(train_seed)
 
     revision = git_revision()  # the code that trains, not the one at the time of a save
 
@@ -445,20 +525,35 @@ def train(algo: str, hyperparams: Mapping[str, Any], out: str | os.PathLike,
                 "n_envs": hp["n_envs"], "timesteps": int(model.num_timesteps),
                 "train_wall_s": wall_before + time.time() - started,
                 "git_revision": revision, "hyperparams": dict(hyperparams),
-                "obs": ["theta_K"] + (["next_layer/n_layers"] if wrapper["layer_in_obs"]
-                                      else []) + (
-                    ["next_mask"] if wrapper["mask_in_obs"] else []), **wrapper}
+                "obs": (list(CONTROL_FEATURES) if wrapper["features"] == "control" else
+                        ["theta_K"] + (["next_layer/n_layers"] if wrapper["layer_in_obs"]
+                                       else []) + (
+                            ["next_mask"] if wrapper["mask_in_obs"] else [])),
+                "plant_version": plant_version(make_config(**env_kwargs).fidelity),
+                **wrapper}
 
     cbs = _callbacks(out, env_id, eval_kw, eval_seeds, eval_freq, checkpoint_freq, total,
                      progress, meta, wrapper, process, hyperparams, tuple(eval_layers))
     remaining = max(0, total - int(model.num_timesteps))
-    model.learn(remaining, callback=cbs, reset_num_timesteps=not resume, tb_log_name=algo)
+    model.learn(remaining, callback=cbs, reset_num_timesteps=start is None,
+                tb_log_name=algo)
     final = meta()
     save_policy(model, venv.obs_rms, venv.clip_obs, venv.epsilon, out / "final", final,
                 hyperparams)
     save_policy(model, venv.obs_rms, venv.clip_obs, venv.epsilon, ckpt, final, hyperparams)
     venv.close()
     return final
+
+
+def _check_finetune_budget(algo: str, settings: Mapping[str, Any], total: int) -> None:
+    """``ValueError`` when a fine-tune of ``total`` steps would never update the policy."""
+    if algo == "sac" and total <= int(settings.get("learning_starts", 100)):
+        raise ValueError(f"fine-tune of {total} steps with learning_starts="
+                         f"{settings.get('learning_starts', 100)}: SAC would only explore "
+                         "(set learning_starts below the budget)")
+    if algo == "ppo" and total < int(settings.get("n_steps", 2048)):
+        raise ValueError(f"fine-tune of {total} steps with n_steps="
+                         f"{settings.get('n_steps', 2048)}: PPO would not update once")
 
 
 def ship_policy(src: str | os.PathLike, dest: str | os.PathLike = DEFAULT_POLICY_DIR) -> Path:

@@ -153,3 +153,270 @@ class KnotPowerAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
             knots_to_profile(knots, self._mask))
         self._mask = np.asarray(info["next_mask"], dtype=bool)
         return obs, reward, terminated, truncated, info
+
+
+# --------------------------------------------------------------------------- the control recipe
+# The wrappers below are the training recipe of docs/rl.md: a policy that sees what a
+# control engineer would feed back (the last layer's error and power) and the next
+# layer's shape, a reward on the quantity it is judged on, a residual on top of the
+# nominal agent, and plants drawn at random around the nominal one.
+
+CONTROL_FEATURES = ("theta/1000K", "next_layer/n_layers", "last_error/d_ref",
+                    "last_power", "next_lit_fraction", "next_first_lit/N", "next_last_lit/N")
+"""The policy input of :func:`control_features`, in order (all O(1), dimensionless)."""
+
+
+def control_features(observation: np.ndarray, info: Mapping[str, Any], n_layers: int,
+                     target_depth: float, power_min: float, power_max: float) -> np.ndarray:
+    """Policy input (:data:`CONTROL_FEATURES`) from the env's observation and info.
+
+    theta / 1000 K; the index of the layer to print over ``n_layers``; the last layer's
+    mean depth error over its lit segments (``info["depth"]`` where ``info["power"]`` >
+    0) divided by the target depth d_ref (0 before the first layer); its mean lit power
+    mapped from [u_min, u_max] to [-1, 1] (0 before the first layer); the next layer's
+    lit fraction and the positions of its first and last lit segments over N (0 for an
+    unlit layer).
+
+    :param observation: ``[theta]``, K.
+    :param info: the env's info (``next_layer``, ``next_mask``; after a step also
+        ``depth``, m, and ``power``, W).
+    :return: float32 (7,).
+    """
+    obs = np.asarray(observation, dtype=np.float64).reshape(-1)
+    if obs.size != 1 or not np.isfinite(obs[0]):
+        raise ValueError(f"observation {obs.tolist()} must be one finite theta, K")
+    for key in ("next_layer", "next_mask"):
+        if key not in info:
+            raise ValueError(f"info has no {key!r} entry (the policy input needs it)")
+    mask = np.asarray(info["next_mask"], dtype=bool).reshape(-1)
+    err, pw = 0.0, 0.0
+    if "depth" in info and "power" in info:
+        power = np.asarray(info["power"], dtype=np.float64).reshape(-1)
+        lit = power > 0.0
+        if lit.any():
+            depth = np.asarray(info["depth"], dtype=np.float64).reshape(-1)
+            err = (float(depth[lit].mean()) - target_depth) / target_depth
+            pw = 2.0 * (float(power[lit].mean()) - power_min) / (power_max - power_min) - 1.0
+    on = np.flatnonzero(mask)
+    n = max(mask.size, 1)
+    first, last = (on[0] / n, (on[-1] + 1) / n) if on.size else (0.0, 0.0)
+    return np.array([obs[0] / 1000.0, float(info["next_layer"]) / float(n_layers), err, pw,
+                     on.size / n, first, last], dtype=np.float32)
+
+
+class ControlObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Observation :func:`control_features` (7 values, see :data:`CONTROL_FEATURES`).
+
+    ``Box(-10, 10, (7,), float32)``; the info is passed on unchanged.
+    """
+
+    def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        self.observation_space = spaces.Box(-10.0, 10.0, (len(CONTROL_FEATURES),), np.float32)
+
+    def _features(self, obs, info):
+        cfg = self.env.unwrapped.cfg
+        p = cfg.process
+        return np.clip(control_features(obs, info, p.n_layers, p.target_depth, p.power_min,
+                                        p.power_max), -10.0, 10.0)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return self._features(obs, info), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._features(obs, info), reward, terminated, truncated, info
+
+
+def layer_mean_reward(info: Mapping[str, Any], prev_power: float | None, target_depth: float,
+                      power_min: float, power_max: float, rate: float) -> float:
+    """``-((mean lit depth - d_ref) / d_ref)^2 - rate ((P - P_prev) / (u_max - u_min))^2``
+    of one printed layer (dimensionless): the squared layer-mean error the policy is
+    scored on, and a small charge on the change of the layer's mean lit power P (W)
+    from the layer before (none on the first layer, ``prev_power`` None)."""
+    power = np.asarray(info["power"], dtype=np.float64)
+    lit = power > 0.0
+    if not lit.any():
+        return 0.0
+    err = (float(np.asarray(info["depth"])[lit].mean()) - target_depth) / target_depth
+    p = float(power[lit].mean())
+    du = 0.0 if prev_power is None else (p - prev_power) / (power_max - power_min)
+    return -(err ** 2) - rate * du ** 2
+
+
+class LayerMeanReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Training reward :func:`layer_mean_reward` in place of the env's (which stays the
+    paper's cost, in ``info["env_reward"]``).
+
+    :param rate: weight of the power-change term (-), default 0.05 (the env's r).
+    """
+
+    def __init__(self, env: gym.Env, rate: float = 0.05):
+        gym.utils.RecordConstructorArgs.__init__(self, rate=rate)
+        gym.Wrapper.__init__(self, env)
+        if not (np.isfinite(rate) and rate >= 0):
+            raise ValueError(f"rate={rate} must be finite and >= 0")
+        self.rate = float(rate)
+        self._prev: float | None = None
+
+    def reset(self, **kwargs):
+        self._prev = None
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        p = self.env.unwrapped.cfg.process
+        r = layer_mean_reward(info, self._prev, p.target_depth, p.power_min, p.power_max,
+                              self.rate)
+        lit = np.asarray(info["power"]) > 0
+        self._prev = float(np.asarray(info["power"])[lit].mean()) if lit.any() else self._prev
+        return obs, r, terminated, truncated, {**info, "env_reward": reward}
+
+
+def nominal_base(env: gym.Env) -> Any:
+    """The base agent of a residual policy on ``env``: the ``nominal`` agent built for
+    it (:meth:`agents.nominal.NominalAgent.from_env`) on the shipped LPV model of its
+    plant, or, where none is shipped (e.g. the thermal plant at dx = 14 um), on the
+    default model (:data:`agents.model_agent.DEFAULT_MODEL_PATH`), the mismatch kept in
+    ``agent.mismatches``. A randomised plant is a deliberate mismatch: not warned."""
+    import warnings
+
+    from agents.model_agent import DEFAULT_MODEL_PATH, ModelMismatchWarning
+    from agents.nominal import NominalAgent
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ModelMismatchWarning)
+        try:
+            return NominalAgent.from_env(env)
+        except ValueError:  # no shipped model of this plant
+            return NominalAgent.from_env(env, model=DEFAULT_MODEL_PATH)
+
+
+def residual_profile(base: np.ndarray, action: np.ndarray, mask: np.ndarray, span: float,
+                     power_min: float, power_max: float) -> np.ndarray:
+    """``base`` (W, (N,)) plus ``span`` (W) times the knots ``action`` (in [-1, 1]^K)
+    interpolated over the lit segments, clipped to the bounds; 0 W where ``mask`` is off."""
+    a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+    mask = np.asarray(mask, dtype=bool)
+    out = np.asarray(base, dtype=np.float64) + knots_to_profile(span * a, mask)
+    return np.where(mask, np.clip(out, power_min, power_max), 0.0)
+
+
+class ResidualAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Action: K values in [-1, 1], a residual of up to ``span_W`` W on the power of a
+    base agent (default the ``nominal`` agent built for the env,
+    :class:`agents.nominal.NominalAgent`), interpolated over the next layer's lit
+    segments (:func:`residual_profile`). The base agent sees every observation and
+    info, as it would running alone (its bias filter included), and is reset with the env.
+
+    :param n_knots: K, 1 <= K <= N.
+    :param span_W: the largest residual, W.
+    """
+
+    def __init__(self, env: gym.Env, n_knots: int = 2, span_W: float = 25.0, base: Any = None):
+        gym.utils.RecordConstructorArgs.__init__(self, n_knots=n_knots, span_W=span_W)
+        gym.Wrapper.__init__(self, env)
+        p = env.unwrapped.cfg.process
+        if not 1 <= int(n_knots) <= p.n_controls:
+            raise ValueError(f"n_knots={n_knots} must be in [1, N={p.n_controls}]")
+        if not (np.isfinite(span_W) and span_W > 0):
+            raise ValueError(f"span_W={span_W} must be a positive power, W")
+        self.n_knots, self.span = int(n_knots), float(span_W)
+        self.action_space = spaces.Box(-1.0, 1.0, (self.n_knots,), np.float32)
+        self._base_given = base
+        self.base = base
+        self._obs = None
+        self._info: Mapping[str, Any] = {}
+
+    def _make_base(self):
+        return self._base_given if self._base_given is not None else nominal_base(self.env)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        # rebuilt per print: a randomised env may have changed its masks and bounds
+        self.base = self._make_base()
+        self.base.reset()
+        self._obs, self._info = obs, info
+        return obs, info
+
+    def step(self, action):
+        p = self.env.unwrapped.cfg.process
+        mask = np.asarray(self._info["next_mask"], dtype=bool)
+        base = self.base.act(self._obs, self._info)
+        u = residual_profile(base, action, mask, self.span, p.power_min, p.power_max)
+        obs, reward, terminated, truncated, info = self.env.step(u)
+        self._obs, self._info = obs, info
+        return obs, reward, terminated, truncated, info
+
+
+def random_part(rng: np.random.Generator, n_layers: int, n_controls: int) -> np.ndarray:
+    """A random trapezoid (bool (n_layers, N)): a base of 50-100 % of the track (the
+    lit fractions the surrogate was fitted on, brick and overhang), at a random place,
+    each side moving out or in by 0 or 1 segment per layer (drawn per side), never
+    narrower than half the track. The brick is one of its shapes; the overhang is
+    close to one."""
+    half = n_controls // 2
+    base = int(rng.integers(half, n_controls + 1))
+    lo = int(rng.integers(0, n_controls - base + 1))
+    hi = lo + base
+    dlo, dhi = int(rng.integers(-1, 2)), int(rng.integers(-1, 2))
+    masks = np.zeros((n_layers, n_controls), dtype=bool)
+    for k in range(n_layers):
+        a = min(max(0, lo - dlo * k), n_controls - half)
+        b = max(min(n_controls, hi + dhi * k), a + half)
+        masks[k, a:b] = True
+    return masks
+
+
+_DR_STREAM = 0x5D0
+"""Spawn key that keeps the randomisation's draws apart from the env's own stream."""
+
+
+class DomainRandomization(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Every print on a plant drawn around the nominal one: at each ``reset`` the
+    absorptivity (-) and the layer thickness (m) are drawn uniformly from their ranges
+    and the part from ``parts`` ("brick", "overhang", "random": :func:`random_part`),
+    and the env is rebuilt with them (:meth:`lpbf_env.env.LPBFLayerEnv.reconfigure`).
+    The draws come from a generator seeded by the first ``reset(seed=...)``; what was
+    drawn is ``info["randomized"]``.
+
+    :param absorptivity: (low, high), default 0.27 +- 15 % (the surrogate's absorptivity
+        scaling was measured at 0.24 and 0.30: the ends are a short extrapolation).
+    :param layer_thickness: (low, high), m, default 20-30 um.
+    :param parts: the shapes to draw from, with equal probability.
+    """
+
+    def __init__(self, env: gym.Env, absorptivity: tuple[float, float] = (0.2295, 0.3105),
+                 layer_thickness: tuple[float, float] = (20e-6, 30e-6),
+                 parts: tuple[str, ...] = ("brick", "overhang", "random")):
+        gym.utils.RecordConstructorArgs.__init__(self, absorptivity=absorptivity,
+                                                 layer_thickness=layer_thickness, parts=parts)
+        gym.Wrapper.__init__(self, env)
+        for name, (lo, hi) in (("absorptivity", absorptivity),
+                               ("layer_thickness", layer_thickness)):
+            if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+                raise ValueError(f"{name}=({lo}, {hi}) must be a positive range")
+        bad = [p for p in parts if p not in ("brick", "overhang", "random")]
+        if bad or not parts:
+            raise ValueError(f"parts={parts!r}: choose from 'brick', 'overhang', 'random'")
+        self.ranges = {"absorptivity": tuple(map(float, absorptivity)),
+                       "layer_thickness": tuple(map(float, layer_thickness))}
+        self.parts = tuple(parts)
+        self._rng: np.random.Generator | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None or self._rng is None:
+            # a stream of its own: default_rng(seed) would repeat the env's np_random
+            self._rng = np.random.default_rng(
+                None if seed is None else np.random.SeedSequence([int(seed), _DR_STREAM]))
+        base = self.env.unwrapped
+        p = base.cfg.process
+        draw = {k: float(self._rng.uniform(lo, hi)) for k, (lo, hi) in self.ranges.items()}
+        part = self.parts[int(self._rng.integers(len(self.parts)))]
+        geometry = (random_part(self._rng, p.n_layers, p.n_controls) if part == "random"
+                    else part)
+        base.reconfigure(geometry=geometry, **draw)
+        obs, info = self.env.reset(seed=seed, options=options)
+        return obs, {**info, "randomized": {**draw, "part": part}}

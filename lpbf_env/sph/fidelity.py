@@ -7,7 +7,10 @@ interface (``reset``, ``print_layer``, ``next_mask``, ``field``, ``get_state``,
 * ``"thermal"``: :class:`.thermal_plant.ThermalPlant`, fixed particles on a
   lattice, enthalpy conduction, laser and losses (docs/plant.md);
 * ``"thermofluid"``: :class:`.thermofluid_plant.ThermoFluidPlant`, the paper's
-  plant, the same plus the flow of the melt on powder grains (docs/thermofluid.md).
+  plant, the same plus the flow of the melt on powder grains (docs/thermofluid.md);
+* ``"surrogate"``: :class:`lpbf_env.surrogate.SurrogatePlant`, no particles: the
+  LPV model within a layer, a fitted theta transition and the measured noise of the
+  plant it stands for (docs/rl.md).
 """
 
 from __future__ import annotations
@@ -15,12 +18,14 @@ from __future__ import annotations
 from .. import budget
 from ..config import FIDELITIES, PlantConfig
 from ..geometry import Geometry
+from ..surrogate import SurrogatePlant
 from .thermal_plant import ThermalPlant
 from .thermofluid_plant import ThermoFluidPlant
 
 DRIVERS: dict[str, type[ThermalPlant]] = {
     "thermal": ThermalPlant,
     "thermofluid": ThermoFluidPlant,
+    "surrogate": SurrogatePlant,
 }
 """Driver class of each fidelity name."""
 

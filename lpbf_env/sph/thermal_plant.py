@@ -150,6 +150,11 @@ class ThermalPlant:
     #: the particle container this fidelity integrates (a fidelity with moving
     #: particles substitutes its own, see :mod:`.moving_particles`)
     particle_class = ParticleSet
+    #: a particle plant: checkpoints, VTK and the field image exist (the surrogate
+    #: fidelity has none)
+    has_particles = True
+    #: info entries of the env this fidelity does not compute (none)
+    unmodelled: tuple[str, ...] = ()
 
     def __init__(self, cfg: PlantConfig, geometry: Geometry | None = None,
                  limits: budget.WorkLimits | dict | None = None, threads: int | str = "auto"):
@@ -247,6 +252,11 @@ class ThermalPlant:
     @property
     def n_layers(self) -> int:
         return self.geometry.n_layers
+
+    @property
+    def ready(self) -> bool:
+        """True once :meth:`reset` has built the particles."""
+        return self.particles is not None
 
     @property
     def done(self) -> bool:

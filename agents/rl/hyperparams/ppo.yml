@@ -1,20 +1,25 @@
-# PPO on the layer-to-layer env, rl-zoo3 format (one entry per env id).
-# Same plant, wrappers and normalisation as sac.yml.
+# PPO on the layer-to-layer env, rl-zoo3 format: the same recipe, plant, wrappers and
+# normalisation as sac.yml (docs/rl.md).
 LPBF-Brick-v0:
-  n_envs: 2
-  n_timesteps: !!float 500
+  n_envs: 1
+  n_timesteps: !!float 50000
   policy: 'MlpPolicy'
   env_kwargs:
-    dx: !!float 14e-6
+    fidelity: surrogate
   env_wrapper:
-    - agents.rl.wrappers.KnotPowerAction:
+    - agents.rl.wrappers.DomainRandomization:
+        absorptivity: [0.2295, 0.3105]
+        layer_thickness: [20.0e-6, 30.0e-6]
+        parts: [brick, overhang, random]
+    - agents.rl.wrappers.ResidualAction:
         n_knots: 2
-    - agents.rl.wrappers.LayerObservation:
-        mask_in_obs: false
-        layer_in_obs: false
+        span_W: 25.0
+    - agents.rl.wrappers.LayerMeanReward:
+        rate: 0.05
+    - agents.rl.wrappers.ControlObservation
   normalize: "{'norm_obs': True, 'norm_reward': True}"
-  n_steps: 64
-  batch_size: 64
+  n_steps: 500
+  batch_size: 100
   n_epochs: 10
   learning_rate: !!float 3e-4
   gamma: 0.9
