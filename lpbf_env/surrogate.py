@@ -57,8 +57,8 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_SURROGATE = DATA_DIR / "surrogate_thermal_dx7.npz"
 """The shipped surrogate: the thermal plant at dx = 7 um, liquidus measure."""
 
-FEATURES = ("1", "theta", "line_energy", "lit_fraction", "theta*lit_fraction",
-            "theta^2", "line_energy*theta", "line_energy*lit_fraction", "height",
+FEATURES = ("1", "theta", "layer_energy", "lit_fraction", "theta*lit_fraction",
+            "theta^2", "layer_energy*theta", "layer_energy*lit_fraction", "height",
             "thickness")
 """Names of :func:`transition_features`, in order."""
 

@@ -31,6 +31,7 @@ from agents.rl import (
     ship_policy,
 )
 from agents.rl import policy_files as rl
+from agents.rl.wrappers import CONTROL_FEATURES
 
 REFERENCE = Path(__file__).parent / "data" / "rl_shipped_actions.npz"
 INFO = {"next_layer": 3, "next_mask": np.ones(40, bool)}
@@ -96,7 +97,8 @@ def _synthetic(d: Path, layer_in_obs: bool = True, algo: str = "sac") -> Path:
 
 
 def test_shipped_policy_reproduces_the_sb3_loaded_actions_bit_for_bit():
-    """The act() outputs recorded with the SB3-zip loader before the conversion."""
+    """The act() outputs recorded with the SB3-zip loader before the conversion
+    (``scripts/run/ship_policy.py``)."""
     ref = _npz(REFERENCE)
     assert sorted(os.listdir(DEFAULT_POLICY_DIR)) == ["hyperparams.yml", NORM_FILE,
                                                       NETWORK_FILE, WEIGHTS_FILE]
@@ -105,6 +107,7 @@ def test_shipped_policy_reproduces_the_sb3_loaded_actions_bit_for_bit():
     assert len(ref["theta"]) >= 50 and (~ref["next_mask"]).any()
     for th, layer, mask, power, knots in zip(ref["theta"], ref["next_layer"], ref["next_mask"],
                                              ref["power"], ref["knots"], strict=True):
+        agent.reset()  # each recorded action from a fresh print (the base agent's filter)
         u = agent.act(np.array([th]), {"next_layer": int(layer), "next_mask": mask})
         np.testing.assert_array_equal(u, power)
         np.testing.assert_array_equal(agent.last["knots"], knots)
@@ -213,7 +216,7 @@ def test_missing_weights_or_description_name_the_file(policy):
 
 @pytest.mark.parametrize("edit, match", [
     (lambda d: d.update(algo="ppo"), r"field 'algo' = 'ppo'; expected 'sac'"),
-    (lambda d: d.update(obs_size=2), r"field 'obs_size' = 2; expected 1"),
+    (lambda d: d.update(obs_size=2), r"field 'obs_size' = 2; expected 7"),
     (lambda d: d.update(action_size=3), r"field 'action_size' = 3; expected 2"),
     (lambda d: d.update(activation="sigmoid"), r"field 'activation' = 'sigmoid'"),
     (lambda d: d.update(output_activation="identity"), r"field 'output_activation'"),
@@ -250,13 +253,13 @@ def test_description_that_is_not_a_json_object_is_refused(policy):
 
 
 @pytest.mark.parametrize("field, value, match", [
-    ("mean", np.array([np.nan]), r"field 'mean' holds non-finite"),
-    ("mean", np.array([np.inf]), r"field 'mean' holds non-finite"),
-    ("mean", np.array([1.0, 2.0]), r"field 'mean' has .* shape \(2,\); expected .* \(1,\)"),
+    ("mean", np.array([np.nan] * 7), r"field 'mean' holds non-finite"),
+    ("mean", np.array([np.inf] * 7), r"field 'mean' holds non-finite"),
+    ("mean", np.array([1.0, 2.0]), r"field 'mean' has .* shape \(2,\); expected .* \(7,\)"),
     ("mean", np.array(["a"]), r"field 'mean' has dtype <U1"),
-    ("var", np.array([-1.0]), r"field 'var' holds negative"),
-    ("var", np.array([np.nan]), r"field 'var' holds non-finite"),
-    ("var", np.array([1.0, 1.0]), r"field 'var' has .* shape \(2,\); expected .* \(1,\)"),
+    ("var", np.array([-1.0] * 7), r"field 'var' holds negative"),
+    ("var", np.array([np.nan] * 7), r"field 'var' holds non-finite"),
+    ("var", np.array([1.0, 1.0]), r"field 'var' has .* shape \(2,\); expected .* \(7,\)"),
     ("count", np.float64(0.0), r"field 'count' = 0.0 must be finite and > 0"),
     ("count", np.float64(np.nan), r"field 'count' = nan"),
     ("clip_obs", np.float64(0.0), r"field 'clip_obs' = 0.0 must be finite and > 0"),
@@ -306,7 +309,8 @@ def test_statistics_structure_and_provenance_are_checked(policy, tmp_path):
     (policy / NORM_FILE).unlink()
     with pytest.raises(FileNotFoundError, match="normalisation statistics file"):
         RLAgent(policy)
-    assert load_normalization(DEFAULT_POLICY_DIR / NORM_FILE, n_obs=1)["count"] > 0
+    assert load_normalization(DEFAULT_POLICY_DIR / NORM_FILE,
+                              n_obs=len(CONTROL_FEATURES))["count"] > 0
 
 
 # --------------------------------------------------------------------------- act() inputs
@@ -340,9 +344,13 @@ def test_act_checks_the_info_it_reads(tmp_path):
     theta = np.array([700.0])
     mask = np.zeros(40, bool)
     mask[3:30] = True
-    u = agent.act(theta, {"next_mask": mask})  # the shipped policy does not read next_layer
-    np.testing.assert_array_equal(agent.act(theta, {"next_mask": mask.astype(np.int8)}), u)
-    np.testing.assert_array_equal(agent.act(theta, {"next_mask": mask.astype(float)}), u)
+    u = agent.act(theta, {"next_layer": 2, "next_mask": mask})
+    for kind in (np.int8, float):  # a 0/1 mask of any real dtype is the same mask
+        agent.reset()
+        np.testing.assert_array_equal(
+            agent.act(theta, {"next_layer": 2, "next_mask": mask.astype(kind)}), u)
+    with pytest.raises(ValueError, match="next_layer"):  # the shipped policy reads it
+        agent.act(theta, {"next_mask": mask})
     layered = RLAgent(_synthetic(tmp_path / "layered", layer_in_obs=True))
     for info, match in (({"next_mask": mask}, "no 'next_layer'"),
                         ({"next_mask": mask, "next_layer": -1}, "must be >= 0"),

@@ -83,7 +83,20 @@ def knots_to_profile(knots: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-class LayerObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class _FeatureObservation(gym.Wrapper):
+    """An observation wrapper whose observation is ``self._features(obs, info)`` of the
+    env's (the info passed on unchanged)."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return self._features(obs, info), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._features(obs, info), reward, terminated, truncated, info
+
+
+class LayerObservation(_FeatureObservation, gym.utils.RecordConstructorArgs):
     """Observation ``[theta (K), next_layer / n_layers]`` (+ the next layer's mask).
 
     ``Box([0, 0(, 0...)], [6000, 1(, 1...)], float32)``. The layer index and the
@@ -112,13 +125,6 @@ class LayerObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _features(self, obs, info):
         return layer_features(obs, info, self.n_layers, self.mask_in_obs, self.layer_in_obs)
 
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        return self._features(obs, info), info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._features(obs, info), reward, terminated, truncated, info
 
 
 class KnotPowerAction(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -204,7 +210,7 @@ def control_features(observation: np.ndarray, info: Mapping[str, Any], n_layers:
                      on.size / n, first, last], dtype=np.float32)
 
 
-class ControlObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class ControlObservation(_FeatureObservation, gym.utils.RecordConstructorArgs):
     """Observation :func:`control_features` (7 values, see :data:`CONTROL_FEATURES`).
 
     ``Box(-10, 10, (7,), float32)``; the info is passed on unchanged.
@@ -221,13 +227,6 @@ class ControlObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return np.clip(control_features(obs, info, p.n_layers, p.target_depth, p.power_min,
                                         p.power_max), -10.0, 10.0)
 
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        return self._features(obs, info), info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._features(obs, info), reward, terminated, truncated, info
 
 
 def layer_mean_reward(info: Mapping[str, Any], prev_power: float | None, target_depth: float,

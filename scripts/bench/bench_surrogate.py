@@ -22,7 +22,8 @@ import numpy as np
 
 
 def print_time(kwargs: dict) -> float:
-    """Wall seconds of one 10-layer brick at 125 W on the plant of ``kwargs``."""
+    """Wall seconds of one brick (10 layers unless ``kwargs`` say) at 125 W on the plant
+    of ``kwargs``."""
     import gymnasium as gym
 
     import lpbf_env  # noqa: F401
@@ -30,39 +31,25 @@ def print_time(kwargs: dict) -> float:
     env = gym.make("LPBF-Brick-v0", **kwargs)
     env.reset(seed=0)
     t0 = time.perf_counter()
-    for _ in range(10):
+    for _ in range(env.unwrapped.cfg.process.n_layers):
         env.step(np.full(40, 125.0))
     return time.perf_counter() - t0
-
-
-class _Timed:
-    """An agent whose every ``act`` wall time (s) is appended to ``times``."""
-
-    def __init__(self, agent, times: list[float]):
-        self.agent, self.times = agent, times
-
-    def reset(self):
-        self.agent.reset()
-
-    def act(self, obs, info):
-        t0 = time.perf_counter()
-        u = self.agent.act(obs, info)
-        self.times.append(time.perf_counter() - t0)
-        return u
 
 
 def act_times(spec: str, prints: int) -> dict:
     """act() wall times (ms) of ``spec`` in closed loop on the surrogate."""
     import gymnasium as gym
 
-    from agents.evaluate import make_agent
+    from agents.evaluate import _TimedAgent, make_agent
     from lpbf_env.rollout import run_episode
 
     times = []
     for s in range(prints):
         env = gym.make("LPBF-Brick-v0", fidelity="surrogate",
                        geometry="brick" if s % 2 == 0 else "overhang")
-        run_episode(env, _Timed(make_agent(spec, env), times), seed=s, progress=False)
+        timed = _TimedAgent(make_agent(spec, env))
+        run_episode(env, timed, seed=s, progress=False)
+        times.extend(timed.times)
     t = np.array(times[10:]) * 1e3  # the first print's calls warm the compiled paths
     return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
             "n": int(t.size)}

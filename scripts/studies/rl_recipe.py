@@ -46,6 +46,9 @@ GEOMETRIES = ("brick", "overhang")
 TUNE_SEEDS = tuple(range(10, 20))
 GRID = {"learning_rate": [3e-4, 1e-3, 3e-3]}
 """The tuning grid (each algorithm and arm, one training seed)."""
+DX14_BASELINES = ("nominal:agents/data/lpv_thermal_dx7.npz", "open-loop")
+"""No LPV model is shipped for dx = 14 um: the nominal agent there runs the dx = 7 um one
+(the residual policies' base does the same, :func:`agents.rl.wrappers.nominal_base`)."""
 FINETUNE = {"sac": {"learning_starts": 50}, "ppo": {"n_steps": 100, "batch_size": 50}}
 """What a fine-tune of a few hundred steps changes: SAC starts learning after 50 steps
 (the replay buffer is not carried over), PPO updates every 100."""
@@ -119,12 +122,15 @@ def _train_task(task: dict) -> dict:
             "train_wall_s": float(meta.get("train_wall_s", float("nan")))}
 
 
-def baselines(env_kwargs: dict, seeds=EVAL_SEEDS) -> dict[str, dict[str, list[float]]]:
-    """Nominal, MPC and open loop on the same plant and seeds."""
+def baselines(env_kwargs: dict, seeds=EVAL_SEEDS,
+              specs: tuple[str, ...] = ("nominal", "mpc", "open-loop")
+              ) -> dict[str, dict[str, list[float]]]:
+    """The agents ``specs`` (:func:`agents.evaluate.make_agent`) on the same plant and
+    seeds."""
     from agents.evaluate import make_agent
 
     return {name: score_policy(lambda env, n=name: make_agent(n, env), env_kwargs, seeds)
-            for name in ("nominal", "mpc", "open-loop")}
+            for name in specs}
 
 
 def aggregate(per_run: list[dict[str, list[float]]]) -> dict[str, Any]:
@@ -236,8 +242,7 @@ def main() -> None:
             "median_run": median["dir"],
             "baselines": {k: {g: {"per_seed_m": v[g], "mean_m": float(np.mean(v[g]))}
                               for g in v}
-                          for k, v in baselines(dx14, [0, 1, 2, 3, 4]).items()
-                          if k != "mpc"}}
+                          for k, v in baselines(dx14, [0, 1, 2, 3, 4], DX14_BASELINES).items()}}
         report_path.write_text(dumps(report) + "\n")
         if args.ship:
             from agents.rl.training import ship_policy

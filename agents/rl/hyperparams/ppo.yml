@@ -21,7 +21,7 @@ LPBF-Brick-v0:
   n_steps: 500
   batch_size: 100
   n_epochs: 10
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 3e-3   # tuned (docs/rl.md): best of 3e-4, 1e-3, 3e-3
   gamma: 0.9
   gae_lambda: 0.95
   clip_range: 0.2

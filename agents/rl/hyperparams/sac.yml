@@ -23,7 +23,7 @@ LPBF-Brick-v0:
         rate: 0.05
     - agents.rl.wrappers.ControlObservation
   normalize: "{'norm_obs': True, 'norm_reward': True}"
-  learning_rate: !!float 1e-3
+  learning_rate: !!float 3e-3   # tuned (docs/rl.md): best of 3e-4, 1e-3, 3e-3
   buffer_size: 50000
   batch_size: 256
   learning_starts: 500
