@@ -196,7 +196,7 @@ class LPBFLayerEnv(gym.Env):
     :class:`lpbf_env.budget.DegenerateSceneWarning`.
     ``fidelity="surrogate"``: no particles, the fitted layer model of
     :mod:`lpbf_env.surrogate` (microseconds a layer, for training; no checkpoints, VTK
-    or rendering; the quantities it does not model are NaN in the info).
+    or rendering; the quantities it does not model are left out of the info).
     ``threads="auto"`` (default) or a count: the Numba threads of the plant's kernels;
     ``"auto"`` measures the cores other processes keep busy and uses the free ones
     (one thread in a vector env's or sweep's worker process), see
@@ -225,25 +225,20 @@ class LPBFLayerEnv(gym.Env):
         # the work a layer implies is bounded (lpbf_env.budget) before the geometry's
         # masks or any particle are built
         self.limits = resolve_limits(limits)
-        particles = DRIVERS[self.cfg.fidelity].has_particles
-        if particles:  # the surrogate does no particle work
-            check_work(self.cfg, self.limits, warn=False)
-        else:
+        if not DRIVERS[self.cfg.fidelity].has_particles:
             self.metadata = {**self.metadata, "render_modes": []}  # nothing to draw
             if vtk_dir is not None or render_mode is not None:
                 raise ValueError(f"fidelity={self.cfg.fidelity!r} has no particles: vtk_dir "
                                  "and render_mode need a particle plant ('thermal', "
                                  "'thermofluid')")
-        self.geometry = make_geometry(p.geometry, p.n_layers, p.n_controls)
-        self.plant = make_plant(self.cfg, self.geometry, self.limits, threads)
         self._threads = threads
+        self._build(self.cfg)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}; supported: "
                              f"{self.metadata['render_modes']}")
         self.render_mode = render_mode
         self.action_space = spaces.Box(p.power_min, p.power_max, (p.n_controls,), np.float32)
         self.observation_space = spaces.Box(0.0, T_CAP, (1,), np.float32)
-        self.last_result: LayerResult | None = None
         self.plant_version = plant_version(self.cfg.fidelity)
         """The version of the plant behind this env (:mod:`lpbf_env.versions`)."""
 
@@ -347,14 +342,17 @@ class LPBFLayerEnv(gym.Env):
             if int(shape[0]) != self.cfg.process.n_layers:
                 raise ValueError(f"reconfigure: geometry has {shape[0]} layers, the env "
                                  f"prints {self.cfg.process.n_layers}")
-        cfg = make_config(self.cfg, **overrides)
-        if DRIVERS[cfg.fidelity].has_particles:
+        self._build(make_config(self.cfg, **overrides))
+
+    def _build(self, cfg: PlantConfig) -> None:
+        """The geometry and plant of ``cfg``, its work bounded first (lpbf_env.budget)."""
+        if DRIVERS[cfg.fidelity].has_particles:  # the surrogate does no particle work
             check_work(cfg, self.limits, warn=False)
         p = cfg.process
         geometry = make_geometry(p.geometry, p.n_layers, p.n_controls)
         self.plant = make_plant(cfg, geometry, self.limits, self._threads)
         self.cfg, self.geometry = cfg, geometry
-        self.last_result = None
+        self.last_result: LayerResult | None = None
 
     # ---------------------------------------------------------- checkpoints
     def save_checkpoint(self, path) -> None:

@@ -36,6 +36,7 @@ coefficient in (-1, 1), the LPV model's depth pole inside the unit circle.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -246,8 +247,15 @@ def check_surrogate(s: SurrogateModel, where: str) -> None:
 
 
 def load_surrogate(path: str | os.PathLike | None = None) -> SurrogateModel:
-    """The surrogate in ``path`` (default :data:`DEFAULT_SURROGATE`)."""
-    return SurrogateModel.load(path if path is not None else DEFAULT_SURROGATE)
+    """The surrogate in ``path`` (default :data:`DEFAULT_SURROGATE`), read and checked
+    once per file version (a randomised env builds a plant for every print)."""
+    p = Path(path if path is not None else DEFAULT_SURROGATE).resolve()
+    return _load_cached(str(p), p.stat().st_mtime_ns if p.exists() else -1)
+
+
+@functools.lru_cache(maxsize=8)
+def _load_cached(path: str, mtime_ns: int) -> SurrogateModel:
+    return SurrogateModel.load(path)
 
 
 FREE_FIELDS = frozenset({"fidelity", "absorptivity", "layer_thickness", "geometry",
@@ -345,7 +353,6 @@ class SurrogatePlant:
         self.theta = float("nan")
         self._rng: np.random.Generator | None = None
         self._seed_offset = 0.0
-        self.particles = None
 
     @property
     def n_layers(self) -> int:

@@ -164,13 +164,23 @@ class RLAgent(BaseAgent):
         self.target_depth = float(meta.get("target_depth", ProcessConfig().target_depth))
         span = meta.get("residual_span_W")
         self.residual_span = None if span is None else _check_number("residual_span_W", span)
-        self.base = base
-        if self.residual_span is not None and self.base is None:
+        self._base = base
+
+    @property
+    def base(self) -> BaseAgent | None:
+        """A residual policy's base agent (None for a plain policy). Without one given
+        (``base=``, :meth:`from_env`): the default plant's ``nominal`` agent at the
+        policy's target, built when first needed."""
+        if self._base is None and self.residual_span is not None:
             from agents.nominal import NominalAgent
 
-            # without an env: the default plant's nominal agent at the policy's target
-            self.base = NominalAgent(power_min=self.power_min, power_max=self.power_max,
-                                     target_depth=self.target_depth)
+            self._base = NominalAgent(power_min=self.power_min, power_max=self.power_max,
+                                      target_depth=self.target_depth)
+        return self._base
+
+    @base.setter
+    def base(self, agent: BaseAgent | None) -> None:
+        self._base = agent
 
     @classmethod
     def from_env(cls, env: Any, path: str | os.PathLike | None = None,
@@ -196,8 +206,8 @@ class RLAgent(BaseAgent):
 
     def reset(self) -> None:
         """Forget the print (the base agent's estimate, the history)."""
-        if self.base is not None and hasattr(self.base, "reset"):
-            self.base.reset()
+        if self._base is not None and hasattr(self._base, "reset"):
+            self._base.reset()
         self.history = []
         self.last = {}
 
@@ -285,9 +295,8 @@ class RLAgent(BaseAgent):
     def policy_input(self, observation: np.ndarray, info: Mapping[str, Any]) -> np.ndarray:
         """The policy's input before normalisation (its metadata's ``features``)."""
         if self.features == "control":
-            return np.clip(control_features(observation, info, self.n_layers,
-                                            self.target_depth, self.power_min,
-                                            self.power_max), -10.0, 10.0)
+            return control_features(observation, info, self.n_layers, self.target_depth,
+                                    self.power_min, self.power_max)
         return layer_features(observation, info, self.n_layers, self.mask_in_obs,
                               self.layer_in_obs)
 

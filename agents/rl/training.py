@@ -281,12 +281,6 @@ def _bounds_of(meta: Mapping[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- training
 
 
-def _frozen_agent(model, obs_rms, clip_obs: float, epsilon: float, meta: Mapping[str, Any],
-                  env_kwargs: Mapping[str, Any]) -> _LiveAgent:
-    return _LiveAgent(model, np.array(obs_rms.mean), np.array(obs_rms.var), clip_obs, epsilon,
-                      meta)
-
-
 class _LiveAgent(RLAgent):
     """The policy being trained, with a snapshot of its normalisation, as an agent: the
     input and output of :class:`RLAgent` (one code path), the forward pass SB3's."""
@@ -310,7 +304,8 @@ class _LiveAgent(RLAgent):
 def _evaluation_agent(model, venv, meta: Mapping[str, Any], env) -> _LiveAgent:
     """The live policy for the evaluation print on ``env`` (a residual policy's base
     built for that env)."""
-    agent = _frozen_agent(model, venv.obs_rms, venv.clip_obs, venv.epsilon, meta, {})
+    agent = _LiveAgent(model, np.array(venv.obs_rms.mean), np.array(venv.obs_rms.var),
+                       venv.clip_obs, venv.epsilon, meta)
     if agent.residual_span is not None:
         agent.base = nominal_base(env)
     return agent
@@ -363,9 +358,10 @@ def _callbacks(out: Path, eval_env_id: str, eval_env_kwargs: Mapping[str, Any],
             venv = self.model.get_env()
             rms_env = venv.obs_rms
             rms, rets = [], []
+            meta = save_meta()
             for s in eval_seeds:
                 env = make_base_env(eval_env_id, eval_env_kwargs)
-                agent = _evaluation_agent(self.model, venv, save_meta(), env)
+                agent = _evaluation_agent(self.model, venv, meta, env)
                 rec = run_episode(env, agent, seed=int(s), progress=False)
                 env.close()
                 rms.append(rms_depth_error(rec, process.target_depth, eval_layers))

@@ -172,6 +172,19 @@ CONTROL_FEATURES = ("theta/1000K", "next_layer/n_layers", "last_error/d_ref",
 """The policy input of :func:`control_features`, in order (all O(1), dimensionless)."""
 
 
+def lit_means(info: Mapping[str, Any]) -> tuple[float, float] | None:
+    """(mean depth m, mean power W) over the lit segments (``info["power"]`` > 0) of the
+    layer an info reports, or None when it reports none (after ``reset``) or none was lit."""
+    if "depth" not in info or "power" not in info:
+        return None
+    power = np.asarray(info["power"], dtype=np.float64).reshape(-1)
+    lit = power > 0.0
+    if not lit.any():
+        return None
+    depth = np.asarray(info["depth"], dtype=np.float64).reshape(-1)
+    return float(depth[lit].mean()), float(power[lit].mean())
+
+
 def control_features(observation: np.ndarray, info: Mapping[str, Any], n_layers: int,
                      target_depth: float, power_min: float, power_max: float) -> np.ndarray:
     """Policy input (:data:`CONTROL_FEATURES`) from the env's observation and info.
@@ -186,7 +199,7 @@ def control_features(observation: np.ndarray, info: Mapping[str, Any], n_layers:
     :param observation: ``[theta]``, K.
     :param info: the env's info (``next_layer``, ``next_mask``; after a step also
         ``depth``, m, and ``power``, W).
-    :return: float32 (7,).
+    :return: float32 (7,), each clipped to [-10, 10] (the observation space).
     """
     obs = np.asarray(observation, dtype=np.float64).reshape(-1)
     if obs.size != 1 or not np.isfinite(obs[0]):
@@ -196,18 +209,16 @@ def control_features(observation: np.ndarray, info: Mapping[str, Any], n_layers:
             raise ValueError(f"info has no {key!r} entry (the policy input needs it)")
     mask = np.asarray(info["next_mask"], dtype=bool).reshape(-1)
     err, pw = 0.0, 0.0
-    if "depth" in info and "power" in info:
-        power = np.asarray(info["power"], dtype=np.float64).reshape(-1)
-        lit = power > 0.0
-        if lit.any():
-            depth = np.asarray(info["depth"], dtype=np.float64).reshape(-1)
-            err = (float(depth[lit].mean()) - target_depth) / target_depth
-            pw = 2.0 * (float(power[lit].mean()) - power_min) / (power_max - power_min) - 1.0
+    last_layer = lit_means(info)
+    if last_layer is not None:
+        err = (last_layer[0] - target_depth) / target_depth
+        pw = 2.0 * (last_layer[1] - power_min) / (power_max - power_min) - 1.0
     on = np.flatnonzero(mask)
     n = max(mask.size, 1)
     first, last = (on[0] / n, (on[-1] + 1) / n) if on.size else (0.0, 0.0)
-    return np.array([obs[0] / 1000.0, float(info["next_layer"]) / float(n_layers), err, pw,
-                     on.size / n, first, last], dtype=np.float32)
+    x = np.array([obs[0] / 1000.0, float(info["next_layer"]) / float(n_layers), err, pw,
+                  on.size / n, first, last], dtype=np.float32)
+    return np.clip(x, -10.0, 10.0)
 
 
 class ControlObservation(_FeatureObservation, gym.utils.RecordConstructorArgs):
@@ -222,11 +233,9 @@ class ControlObservation(_FeatureObservation, gym.utils.RecordConstructorArgs):
         self.observation_space = spaces.Box(-10.0, 10.0, (len(CONTROL_FEATURES),), np.float32)
 
     def _features(self, obs, info):
-        cfg = self.env.unwrapped.cfg
-        p = cfg.process
-        return np.clip(control_features(obs, info, p.n_layers, p.target_depth, p.power_min,
-                                        p.power_max), -10.0, 10.0)
-
+        p = self.env.unwrapped.cfg.process
+        return control_features(obs, info, p.n_layers, p.target_depth, p.power_min,
+                                p.power_max)
 
 
 def layer_mean_reward(info: Mapping[str, Any], prev_power: float | None, target_depth: float,
@@ -235,13 +244,11 @@ def layer_mean_reward(info: Mapping[str, Any], prev_power: float | None, target_
     of one printed layer (dimensionless): the squared layer-mean error the policy is
     scored on, and a small charge on the change of the layer's mean lit power P (W)
     from the layer before (none on the first layer, ``prev_power`` None)."""
-    power = np.asarray(info["power"], dtype=np.float64)
-    lit = power > 0.0
-    if not lit.any():
+    means = lit_means(info)
+    if means is None:
         return 0.0
-    err = (float(np.asarray(info["depth"])[lit].mean()) - target_depth) / target_depth
-    p = float(power[lit].mean())
-    du = 0.0 if prev_power is None else (p - prev_power) / (power_max - power_min)
+    err = (means[0] - target_depth) / target_depth
+    du = 0.0 if prev_power is None else (means[1] - prev_power) / (power_max - power_min)
     return -(err ** 2) - rate * du ** 2
 
 
@@ -269,8 +276,8 @@ class LayerMeanReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
         p = self.env.unwrapped.cfg.process
         r = layer_mean_reward(info, self._prev, p.target_depth, p.power_min, p.power_max,
                               self.rate)
-        lit = np.asarray(info["power"]) > 0
-        self._prev = float(np.asarray(info["power"])[lit].mean()) if lit.any() else self._prev
+        means = lit_means(info)
+        self._prev = means[1] if means is not None else self._prev
         return obs, r, terminated, truncated, {**info, "env_reward": reward}
 
 
