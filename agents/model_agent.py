@@ -30,6 +30,7 @@ from agents.lpv.shipped import (
     PLANT_FIELDS,
     PROCESS_FIELDS,
     SHIPPED_DIR,
+    VERSION_FIELDS,
     describe,
     model_mismatches,
     select_model,
@@ -164,10 +165,12 @@ class ModelAgent(BaseAgent):
         geometry's masks from its configuration, and the model of its plant.
 
         :param model: None (default): the shipped model whose fidelity, dx, melt pool
-            measure and plant version match the env's (``ValueError`` naming the field
-            if none does); a model or path: used as given, with a
-            :class:`ModelMismatchWarning` naming every field in which it differs from
-            the env (its plant, or the layer thickness and absorptivity it was
+            measure and plant version match the env's, else one of an earlier version of
+            the same plant with a :class:`ModelMismatchWarning` naming both versions
+            (``ValueError`` naming the field if none matches fidelity, dx and measure,
+            :func:`agents.lpv.shipped.select_model`); a model or path: used as given,
+            with a :class:`ModelMismatchWarning` naming every field in which it differs
+            from the env (its plant, or the layer thickness and absorptivity it was
             identified at), also kept in ``agent.mismatches``.
         """
         if model is None:
@@ -199,20 +202,22 @@ class ModelAgent(BaseAgent):
 
         :raises ValueError: naming every setting in which they differ (N, bounds, target
             depth, layer thickness and, for the MPC, the weights), and every plant field
-            (fidelity, dx, melt pool measure, plant version) in which the model's
-            identification differs from the env's plant.
-        :return: the process conditions (layer thickness, absorptivity) in which the
+            (fidelity, dx, melt pool measure) in which the model's identification
+            differs from the env's plant.
+        :return: the plant version (a model of an earlier version of the same plant)
+            and the process conditions (layer thickness, absorptivity) in which the
             model's identification differs from the env: a mismatch, not an error.
         """
         bad = [f"{k}: env {a!r}, agent {b!r}" for k, (a, b) in self._settings_pairs(env).items()
                if a != b]
-        plant = model_mismatches(self.model, env, PLANT_FIELDS)
+        plant = [m for m in model_mismatches(self.model, env, PLANT_FIELDS)
+                 if m[0] not in VERSION_FIELDS]
         if plant:
             bad.append("model of another plant (" + describe(plant) + ")")
         if bad:
             raise ValueError(f"the agent does not match the env (build it with "
                              f"{type(self).__name__}.from_env): " + "; ".join(bad))
-        return model_mismatches(self.model, env, PROCESS_FIELDS)
+        return model_mismatches(self.model, env, VERSION_FIELDS + PROCESS_FIELDS)
 
     def set_noise(self, noise: BiasNoise) -> None:
         """Use other noise figures for the bias filter (it restarts from its prior)."""

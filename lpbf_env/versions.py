@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from .config import FIDELITIES
 
-PLANT_VERSIONS: dict[str, str] = {"thermal": "thermal-1", "thermofluid": "thermofluid-1",
-                                  "surrogate": "surrogate-1"}
+PLANT_VERSIONS: dict[str, str] = {"thermal": "thermal-2", "thermofluid": "thermofluid-2",
+                                  "surrogate": "surrogate-2"}
 """Current version of each fidelity's plant."""
 
 REFERENCE_HASHES: dict[str, dict[str, str]] = {
@@ -31,6 +31,15 @@ REFERENCE_HASHES: dict[str, dict[str, str]] = {
     },
     "thermofluid-1": {
         "thermofluid dx=10um rainfall brick 2 layers": "3dcaf56959163f97",
+    },
+    "thermal-2": {
+        "thermal dx=7um packing brick 3 layers": "bc300365fb1a8b0c",
+        "thermal dx=14um packing brick 3 layers": "367762dd9364fb20",
+        "thermal dx=14um rainfall brick 3 layers": "1ceafa2855537f02",
+        "thermal dx=10um packing overhang 3 layers": "f7f18a70636cd666",
+    },
+    "thermofluid-2": {
+        "thermofluid dx=10um rainfall brick 2 layers": "81f48159905f4a32",
     },
 }
 """First 16 hex digits of each reference print's hash, by plant version (the

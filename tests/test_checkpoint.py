@@ -152,21 +152,24 @@ def test_restore_sets_only_the_attributes_of_the_schema(tmp_path):
 def test_a_checkpoint_carries_its_plant_version_and_another_one_warns(tmp_path, monkeypatch):
     import lpbf_env.env as env_module
     from lpbf_env.checkpoint import load
+    from lpbf_env.versions import plant_version
 
+    current = plant_version("thermal")
     env = gym.make("LPBF-Brick-v0", **TINY)
     obs, info = env.reset(seed=0)
-    assert info["plant_version"] == env.unwrapped.plant_version == "thermal-1"
+    assert info["plant_version"] == env.unwrapped.plant_version == current
     _, _, _, _, info = env.step(np.full(40, 125.0))
-    assert info["plant_version"] == "thermal-1"
+    assert info["plant_version"] == current
     env.unwrapped.save_checkpoint(tmp_path / "c.npz")
-    assert load(tmp_path / "c.npz")[1]["plant_version"] == "thermal-1"
+    assert load(tmp_path / "c.npz")[1]["plant_version"] == current
     # the same plant: no warning
     other = gym.make("LPBF-Brick-v0", **TINY)
     other.reset(seed=1)
     other.unwrapped.load_checkpoint(tmp_path / "c.npz")
     # a newer plant version loads it with a warning naming both
-    monkeypatch.setitem(env_module.__dict__, "plant_version", lambda f: f"{f}-2")
+    monkeypatch.setitem(env_module.__dict__, "plant_version", lambda f: f"{current}-next")
     newer = gym.make("LPBF-Brick-v0", **TINY)
     newer.reset(seed=1)
-    with pytest.warns(UserWarning, match="plant version 'thermal-1', this env runs 'thermal-2'"):
+    with pytest.warns(UserWarning,
+                      match=f"plant version '{current}', this env runs '{current}-next'"):
         newer.unwrapped.load_checkpoint(tmp_path / "c.npz")

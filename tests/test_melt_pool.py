@@ -65,7 +65,8 @@ def test_liquidus_crossing_on_a_linear_profile_is_exact():
     T = t_top - slope * (nz - 1 - iz)
     H = np.array([enthalpy(t, mat) for t in T])
     kind = np.full(nz, SOLID, dtype=np.int64)
-    d_liq, _ = melt_pool_liquidus(H, mat, mat[MAT_HL], ix, iz.astype(np.int64), kind)
+    d_liq, _ = melt_pool_liquidus(H, mat, mat[MAT_HL], ix, iz.astype(np.int64), kind,
+                                  iz + 0.5, 0.0, 1.0)
     d_box, _, _ = melt_pool_sample(H, mat, ix, iz.astype(np.int64), kind)
     # T_l is crossed (t_top - T_l) / slope cells below the top centre, + 0.5 to the surface
     expected = (t_top - mat_cfg.liquidus) / slope + 0.5
@@ -88,7 +89,7 @@ def test_liquidus_measure_with_two_particles_in_a_cell():
     T = 2100.0 - 55.0 * (nz - 1 - iz)
     H = np.array([enthalpy(t, mat) for t in T])
     kind = np.full(nz, SOLID, dtype=np.int8)
-    alone = melt_pool_liquidus(H, mat, mat[MAT_HL], ix, iz, kind)
+    alone = melt_pool_liquidus(H, mat, mat[MAT_HL], ix, iz, kind, iz + 0.5, 0.0, 1.0)
     inside = np.flatnonzero(H >= mat[MAT_HL])
     assert inside.size >= 2
     # a cold particle in every inside cell, after the liquid one
@@ -96,6 +97,37 @@ def test_liquidus_measure_with_two_particles_in_a_cell():
     shared = melt_pool_liquidus(np.concatenate([H, cold]), mat, mat[MAT_HL],
                                 np.concatenate([ix, ix[inside]]),
                                 np.concatenate([iz, iz[inside]]),
-                                np.concatenate([kind, kind[inside]]))
+                                np.concatenate([kind, kind[inside]]),
+                                np.concatenate([iz, iz[inside]]) + 0.5, 0.0, 1.0)
     assert shared == alone
     assert 0.0 < shared[0] < nz
+
+
+def test_liquidus_top_edge_is_the_mean_face_of_the_pool_columns():
+    """Three molten columns whose tops stand 0, 1 and 3 rows above the others' (a rough
+    top of whole rows): the top edge is the mean of their top faces, not the highest,
+    so the depth is the mean face minus the (common) liquidus crossing; a column that
+    the region does not reach (cold) does not count, however high it stands."""
+    mat_cfg = MaterialConfig()
+    mat = material_array(mat_cfg, 293.0)
+    slope = 55.0
+    ix, iz, T = [], [], []
+    for c, extra in enumerate((0, 1, 3)):
+        n = 12 + extra
+        ix += [c] * n
+        iz += list(range(n))
+        # the same temperature at the same height in every column: hot at and above row 11
+        T += [2100.0 - slope * max(0, 11 - j) for j in range(n)]
+    # a cold column five rows higher than the rest
+    ix += [3] * 17
+    iz += list(range(17))
+    T += [500.0] * 17
+    ix, iz = np.array(ix, dtype=np.int64), np.array(iz, dtype=np.int64)
+    H = np.array([enthalpy(t, mat) for t in T])
+    kind = np.full(ix.size, SOLID, dtype=np.int8)
+    d_liq, _ = melt_pool_liquidus(H, mat, mat[MAT_HL], ix, iz, kind, 0.3 * (iz + 0.5),
+                                  0.0, 0.3)
+    # with row j centred at j: faces 11.5, 12.5 and 14.5; the liquidus is crossed
+    # (2100 - T_l) / slope rows below row 11's centre
+    crossing = 11.0 - (2100.0 - mat_cfg.liquidus) / slope
+    assert abs(d_liq - ((11.5 + 12.5 + 14.5) / 3 - crossing)) < 1e-9

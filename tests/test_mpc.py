@@ -578,6 +578,52 @@ def test_from_env_refuses_a_plant_without_a_model_and_warns_on_an_explicit_one()
     assert fields == ["layer_thickness", "absorptivity"]
 
 
+def test_a_model_of_an_earlier_plant_version_is_used_with_a_warning(tmp_path):
+    """A model identified on an earlier version of the same plant (fidelity, dx and
+    measure the env's) is selected, and the agent warns naming both versions; check_env
+    reports it beside the process mismatches instead of refusing."""
+    import dataclasses
+
+    import gymnasium as gym
+
+    import lpbf_env  # noqa: F401
+    from agents.lpv.shipped import select_model
+    from agents.model_agent import ModelMismatchWarning
+
+    env = gym.make("LPBF-Brick-v0", dx=7e-6, n_layers=2)
+    current = env.unwrapped.plant_version
+    _, shipped = select_model(env)
+    old = dataclasses.replace(shipped, metadata={**shipped.metadata, "plant_version": "thermal-0"})
+    old.save(tmp_path / "lpv_old.npz")
+    path, model = select_model(env, directory=tmp_path)
+    assert path.name == "lpv_old.npz" and model.metadata["plant_version"] == "thermal-0"
+    with pytest.warns(ModelMismatchWarning,
+                      match=f"plant_version: model 'thermal-0', env '{current}'"):
+        agent = NominalAgent.from_env(env, model=tmp_path / "lpv_old.npz")
+    assert agent.check_env(env) == [("plant_version", "thermal-0", current)]
+    # another dx still refuses
+    coarse = gym.make("LPBF-Brick-v0", dx=14e-6, n_layers=2)
+    with pytest.raises(ValueError, match="dx: model"):
+        select_model(coarse, directory=tmp_path)
+    # a model of the current version at another dx, named to sort first, does not win
+    # over the earlier version of this env's plant ...
+    other_dx = dataclasses.replace(shipped, metadata={**shipped.metadata, "dx": 1e-5,
+                                                      "plant_version": current})
+    other_dx.save(tmp_path / "lpv_a_dx10.npz")
+    assert select_model(env, directory=tmp_path)[0].name == "lpv_old.npz"
+    # ... and the exact version wins over the earlier one
+    dataclasses.replace(shipped, metadata={**shipped.metadata, "plant_version": current}).save(
+        tmp_path / "lpv_z_current.npz")
+    assert select_model(env, directory=tmp_path)[0].name == "lpv_z_current.npz"
+    # a model that names no plant version is not taken for this plant's
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    meta = {k: v for k, v in shipped.metadata.items() if k != "plant_version"}
+    dataclasses.replace(shipped, metadata=meta).save(bare / "lpv_bare.npz")
+    with pytest.raises(ValueError, match="plant_version: model None"):
+        select_model(env, directory=bare)
+
+
 def test_horizon_mismatch_with_model_or_env_is_an_error(model):
     shipped = model_agent.load_model()
     with pytest.raises(ValueError, match="n_controls"):

@@ -195,3 +195,22 @@ def test_corrupt_or_mismatched_policy_gives_clear_errors(trained, tmp_path):
     agent = RLAgent(out / "final")
     with pytest.raises(ValueError, match="n_controls=40"):
         agent.act(np.array([500.0]), {"next_layer": 0, "next_mask": np.ones(20, bool)})
+
+
+def test_a_policy_of_an_earlier_plant_version_warns_naming_both(monkeypatch):
+    """The shipped policy names the plant version it was trained on; once that plant's
+    version moves on, loading the policy warns with both versions."""
+    import warnings
+
+    from agents.rl import RLAgent
+    from lpbf_env.versions import PLANT_VERSIONS
+
+    env = gym.make("LPBF-Brick-v0", fidelity="surrogate")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        agent = RLAgent.from_env(env)  # the current plant: no warning
+    trained_on = agent.metadata["plant_version"]
+    monkeypatch.setitem(PLANT_VERSIONS, "surrogate", "surrogate-next")
+    with pytest.warns(UserWarning, match=f"trained on plant version '{trained_on}'; "
+                                         "that plant is now 'surrogate-next'"):
+        RLAgent.from_env(env)

@@ -22,6 +22,7 @@ from agents.rl.wrappers import (
     residual_profile,
 )
 from lpbf_env.rollout import run_episode
+from lpbf_env.versions import plant_version
 
 SUR = {"fidelity": "surrogate"}
 
@@ -127,7 +128,7 @@ def test_a_short_run_of_the_shipped_recipe_reloads_and_acts_as_trained(algo, tmp
     meta = train(algo, hp, tmp_path, n_timesteps=40, eval_freq=20, eval_seeds=(500,),
                  checkpoint_freq=40, progress=False)
     assert meta["features"] == "control" and meta["residual_span_W"] == 25.0
-    assert meta["plant_version"] == "surrogate-1"
+    assert meta["plant_version"] == plant_version("surrogate")
     env = gym.make("LPBF-Brick-v0", **SUR)
     agent = RLAgent.from_env(env, tmp_path / "final")
     trusted = RLAgent.from_env(env, tmp_path / "final", trusted=True)

@@ -17,13 +17,15 @@ from agents.nominal import NominalAgent
 from lpbf_env.config import ProcessConfig
 from lpbf_env.rollout import run_episode
 from lpbf_env.surrogate import UNMODELLED, SurrogateModel, load_surrogate
+from lpbf_env.versions import plant_version
 
 
 def test_surrogate_env_passes_check_env_and_is_deterministic():
     env = gym.make("LPBF-Brick-v0", fidelity="surrogate")
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=4)
-    assert info["plant_version"] == "surrogate-1" and obs[0] == pytest.approx(293.0, abs=1)
+    assert info["plant_version"] == plant_version("surrogate")
+    assert obs[0] == pytest.approx(293.0, abs=1)
     _, _, _, _, info = env.step(np.full(40, 125.0))
     assert not set(UNMODELLED) & set(info)  # what it does not model is not there
     assert np.all(np.isfinite(info["depth"])) and info["depth"].min() >= 0.0

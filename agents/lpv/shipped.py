@@ -23,7 +23,15 @@ SHIPPED_DIR = Path(__file__).resolve().parent.parent / "data"
 """Where the shipped models live (``lpv_*.npz``)."""
 
 PLANT_FIELDS = ("fidelity", "dx", "melt_pool_measure", "plant_version")
-"""What a model must share with the env to be a model of its plant."""
+"""What identifies the plant a model was identified on; a model must share the first
+three with the env to be used on it, and the plant version to be used without a
+warning (:data:`VERSION_FIELDS`)."""
+
+VERSION_FIELDS = ("plant_version",)
+"""Plant fields in which a model may differ from the env and still be used, with a
+warning naming both (an earlier version of the same fidelity, dx and measure: the
+plant changed in detail, and the model is the best shipped until it is
+re-identified). The other plant fields refuse."""
 
 PROCESS_FIELDS = ("layer_thickness", "absorptivity")
 """Process conditions a model was identified at (m, -): a model used at others is
@@ -101,19 +109,29 @@ def shipped_models(directory: str | Path | None = None) -> dict[Path, LPVModel]:
 
 def select_model(env: Any, directory: str | Path | None = None) -> tuple[Path, LPVModel]:
     """The shipped model of ``env``'s plant: the one whose fidelity, dx, melt pool
-    measure and plant version all match the env's.
+    measure and plant version all match the env's; failing that, one that differs in
+    the plant version alone (:data:`VERSION_FIELDS`: the agents' ``from_env`` then
+    warns, naming both versions).
 
-    :raises ValueError: no shipped model matches; the message names the fields in
-        which the closest one differs and lists what is shipped.
+    :raises ValueError: no shipped model matches fidelity, dx and measure; the
+        message names the fields in which the closest one differs and lists what is
+        shipped.
     """
     models = shipped_models(directory)
     if not models:
         raise FileNotFoundError(f"no shipped LPV model (lpv_*.npz) in "
                                 f"{directory or SHIPPED_DIR}")
-    scored = sorted(((len(model_mismatches(m, env, PLANT_FIELDS)), p.name, p, m)
-                     for p, m in models.items()), key=lambda t: (t[0], t[1]))
-    n_bad, _, path, model = scored[0]
-    if n_bad == 0:
+    def rank(item: tuple[Path, LPVModel]) -> tuple[int, int, str]:
+        # the plant's own fields first, then the version: a model of an earlier version of
+        # the env's plant beats one of another dx, whatever the file names
+        fields = [f for f, _, _ in model_mismatches(item[1], env, PLANT_FIELDS)]
+        own = sum(f not in VERSION_FIELDS for f in fields)
+        return own, len(fields) - own, item[0].name
+
+    path, model = min(models.items(), key=rank)
+    own, n_version, _ = rank((path, model))
+    # a model that names no plant version is not known to be of this plant
+    if own == 0 and (n_version == 0 or isinstance(model.metadata.get("plant_version"), str)):
         return path, model
     shipped = ", ".join(f"{p.name} ({describe_model(m)})" for p, m in models.items())
     raise ValueError(
@@ -129,6 +147,6 @@ def describe_model(model: LPVModel) -> str:
     return f"{c['fidelity']}, dx = {dx}, {c['melt_pool_measure']}, {c['plant_version']}"
 
 
-__all__ = ["PLANT_FIELDS", "PROCESS_FIELDS", "SHIPPED_DIR", "describe", "describe_model",
-           "env_conditions", "model_conditions", "model_mismatches", "select_model",
-           "shipped_models"]
+__all__ = ["PLANT_FIELDS", "PROCESS_FIELDS", "SHIPPED_DIR", "VERSION_FIELDS", "describe",
+           "describe_model", "env_conditions", "model_conditions", "model_mismatches",
+           "select_model", "shipped_models"]

@@ -187,16 +187,27 @@ class RLAgent(BaseAgent):
                  trusted: bool = False) -> RLAgent:
         """The policy for ``env``: its N and bounds checked against the policy's, and a
         residual policy's base agent (``nominal``) built for the env
-        (:meth:`agents.nominal.NominalAgent.from_env`)."""
+        (:meth:`agents.nominal.NominalAgent.from_env`). Warns if the plant it was
+        trained on has a newer version since (naming both)."""
+        import warnings
+
+        from lpbf_env.config import make_config
+        from lpbf_env.versions import plant_version
+
         p = env.unwrapped.cfg.process
         agent = cls(path, n_controls=p.n_controls, power_min=p.power_min,
                     power_max=p.power_max, trusted=trusted)
+        trained_on = agent.metadata.get("plant_version")
+        if trained_on is not None:
+            now = plant_version(make_config(**agent.metadata.get("env_kwargs", {})).fidelity)
+            if trained_on != now:
+                warnings.warn(f"policy {agent.path} was trained on plant version "
+                              f"{trained_on!r}; that plant is now {now!r}", UserWarning,
+                              stacklevel=2)
         if agent.features == "control" and not np.isclose(agent.target_depth, p.target_depth):
             raise ValueError(f"policy {agent.path} was trained for target_depth="
                              f"{agent.target_depth} m, the env's is {p.target_depth} m")
         if p.n_layers != agent.n_layers:
-            import warnings
-
             warnings.warn(f"policy {agent.path} was trained on {agent.n_layers}-layer prints, "
                           f"the env prints {p.n_layers}: its layer-index input leaves the "
                           "range it saw", UserWarning, stacklevel=2)

@@ -8,7 +8,8 @@ Two measures of the fully molten region (fraction of fluid 1, H >= H_l):
   nothing is fully molten. It moves in whole steps of dx.
 * liquidus crossing (:func:`melt_pool_liquidus`): the same region, its bottom and
   side edges placed where the temperature, linear between a molten particle and
-  its non-molten lattice neighbour, crosses the liquidus; continuous in time.
+  its non-molten lattice neighbour, crosses the liquidus, its top edge the mean
+  top face of the region's columns; continuous in time.
 """
 
 from __future__ import annotations
@@ -90,17 +91,29 @@ def _crossing(t_out, t_in, t_thr):
 
 
 @nb.njit(cache=True)
-def melt_pool_liquidus(H, mat, h_thr, ix, iz, kind):
+def melt_pool_liquidus(H, mat, h_thr, ix, iz, kind, z, z_origin, dx):
     """(depth cells, length cells) of the region with H >= ``h_thr``, sub-particle.
 
     The same region as :func:`melt_pool_sample` (``h_thr`` = the liquidus enthalpy,
     ``mat[MAT_HL]``), but its lower and side edges are where the temperature, linear between
-    an inside particle and its outside lattice neighbour, crosses T(h_thr); the top
-    edge is the top of the top-most inside cell (the free surface). Depth and length
+    an inside particle and its outside lattice neighbour, crosses T(h_thr). The top
+    edge is the free surface over the pool: the mean, over the columns the region
+    reaches, of each column's highest inside top face (a particle at height z stands
+    for the slab z +- dx/2; ``z`` (m) the particles' heights, ``z_origin`` (m) the
+    height at which cell row 0 starts, ``dx`` (m) the cell size). Depth and length
     are thus continuous in time instead of moving in whole steps of dx. Floats in
     units of dx; (0, 0) when nothing is inside. A cell holding several particles
     (moving particles) takes the hottest one's temperature, and is inside when any
     of its free particles is.
+
+    Why the mean and not the highest face: on the lattice every column top is a row
+    face, and the highest of the pool's 10-20 columns follows the roughness of the
+    part's top, whose statistics depend on the fraction of a row the recoat plane
+    leaves above the part. That fraction alternates from layer to layer when the
+    layer thickness is not a whole number of rows, and with the highest face the
+    depth alternated with it in every seed (at dx = 10 um, 125 W, seeds 0-9: the top
+    edge's pattern was 1.59 um RMS of the depth's 1.66 um, the molten area's 0.9 %;
+    docs/plant.md). The mean face over the pool is the surface the rows stand for.
     """
     ixmin = 1 << 30
     ixmax = -(1 << 30)
@@ -121,6 +134,9 @@ def melt_pool_liquidus(H, mat, h_thr, ix, iz, kind):
     nz = izmax - izmin + 3
     tg = np.full((nx, nz), np.nan)
     inside = np.zeros((nx, nz), dtype=np.bool_)
+    # each column's highest inside top face (in cells, window coordinates: cell b
+    # spans b - 1/2 .. b + 1/2; a particle stands for a slab dx thick about its z)
+    col_top = np.full(nx, -1e300)
     for i in range(H.shape[0]):
         a = ix[i] - x0
         b = iz[i] - z0
@@ -130,6 +146,9 @@ def melt_pool_liquidus(H, mat, h_thr, ix, iz, kind):
                 tg[a, b] = ti
             if kind[i] != FIXED and H[i] >= h_thr:
                 inside[a, b] = True
+                face = (z[i] - z_origin) / dx - z0
+                if face > col_top[a]:
+                    col_top[a] = face
     t_thr = temperature(h_thr, mat)
     zlow = 1e300
     xlo = 1e300
@@ -145,5 +164,12 @@ def melt_pool_liquidus(H, mat, h_thr, ix, iz, kind):
                 xlo = min(xlo, a - 1.0 + _crossing(tg[a - 1, b], t_in, t_thr))
             if not inside[a + 1, b]:
                 xhi = max(xhi, a + 1.0 - _crossing(tg[a + 1, b], t_in, t_thr))
-    top = izmax - z0 + 0.5
+    # the top edge: the mean over the region's columns of their highest inside face
+    top = 0.0
+    n_top = 0
+    for a in range(1, nx - 1):
+        if col_top[a] > -1e299:
+            top += col_top[a]
+            n_top += 1
+    top /= n_top
     return top - zlow, xhi - xlo

@@ -22,9 +22,12 @@ melt pool bounding box. Instead each layer is built as follows (see
    column, phi_c, is the chord of the grains through that column over D,
    averaged over a running window of one grain diameter (mean about
    coverage * pi / 4);
-3. the column receives round(phi_c * gap / dx) rows of powder particles: the
-   metal of the grains in the gap, consolidated (the melt pool depth then keeps
-   the paper's meaning, the height of fully molten metal, in every fidelity).
+3. the column receives phi_c * gap / dx rows of powder particles, rounded to a
+   whole number with a triangular dither (:func:`whole_rows`: on average that
+   metal, whatever fraction of a row the recoat plane leaves above the part,
+   except within half a row of none): the metal of the grains in the gap,
+   consolidated (the melt pool depth then keeps the paper's meaning, the height
+   of fully molten metal, in every fidelity).
 
 Low columns receive more powder than high ones, so the surface stays level as
 on a real machine, and in the steady state each layer adds t_L of metal (the
@@ -36,7 +39,7 @@ removes those whose centre lies above the plane. Step 3 then follows the same
 rule as the packing, with the local solid fraction measured on the settled bed
 (:func:`bed_rows`):
 
-    phi_c = <m>_c / <g>_c  (clipped to [0, 1]),   rows_c = round(phi_c g_c / dx),
+    phi_c = <m>_c / <g>_c  (clipped to [0, 1]),   rows_c = phi_c g_c / dx (dithered, rounded),
 
 m_c the chord length of the settled grains through column c (their metal per
 unit width, m), g_c the column's gap (m) and <.> the running mean over
@@ -121,10 +124,43 @@ def _running_mean(values: np.ndarray, cfg: PowderConfig, dx: float) -> np.ndarra
 def layer_rows(rng: np.random.Generator, col_x: np.ndarray, gap: np.ndarray,
                track_length: float, cfg: PowderConfig, dx: float) -> np.ndarray:
     """Number of powder particle rows (int, >= 0) to add on top of every column,
-    given the gap (m) between each column's top face and the recoat plane."""
+    given the gap (m) between each column's top face and the recoat plane (the
+    metal, rounded by :func:`whole_rows`)."""
     centres = grain_centres(rng, track_length, cfg)
     phi = solid_fraction(col_x, centres, cfg, dx)
-    return np.rint(phi * np.maximum(gap, 0.0) / dx).astype(np.int64)
+    return whole_rows(rng, phi * np.maximum(gap, 0.0) / dx)
+
+
+def whole_rows(rng: np.random.Generator, rows: np.ndarray) -> np.ndarray:
+    """Whole rows of powder particles (int, >= 0) for the metal ``rows`` (-, in rows of
+    dx) above each column: rounded after adding a triangular dither, the sum of two
+    independent uniform draws on [-1/2, 1/2] row.
+
+    Why not plain rounding: every column top is a lattice face and the recoat plane
+    rises by t_L, which is in general not a whole number of rows (25 um on dx = 7 um is
+    3.57), so the fraction of a row the plane leaves above the part alternates from
+    layer to layer, and with it the error plain rounding makes in every column (its
+    mean and spread). That error shapes the part's top, whose local maxima the melt
+    pool's top edge used to follow: the thermal plant's depth alternated from layer to
+    layer with the same sign in every seed (docs/plant.md). With the triangular dither
+    the rounding error's mean (zero) and variance (1/4 row^2) are the same whatever
+    the input (non-subtractive dither: Wannamaker, Lipshitz, Vanderkooy and Wright,
+    "A theory of nonsubtractive dither", IEEE Trans. Signal Process. 48 (2000)
+    499-516), so each column receives on average exactly its metal and the part's
+    roughness no longer depends on where the plane falls against the rows. The price
+    is a rougher top (standard deviation 6.7-7.0 um against 4.9-5.9 um at dx = 10 um),
+    which scales with dx.
+
+    Near zero the clip at no rows breaks the balance: a column with r < 1/2 row of
+    metal receives on average (1/2 - r)^2 / 2 rows more than r, and one with no gap
+    (its top at the plane) a row in one draw of eight. In the steady state a column
+    receives t_L / dx rows (3.6 at dx = 7 um), and only the highest columns come near.
+    The draws are two per column, so with the packing model the grains of a later
+    layer differ between two dx for the same seed.
+    """
+    rows = np.asarray(rows, dtype=np.float64)
+    dither = rng.uniform(-0.5, 0.5, rows.size) + rng.uniform(-0.5, 0.5, rows.size)
+    return np.maximum(np.rint(rows + dither), 0).astype(np.int64)
 
 
 def bed_metal(bed, col_x: np.ndarray) -> np.ndarray:
@@ -150,13 +186,14 @@ def bed_solid_fraction(bed, col_x: np.ndarray, gap: np.ndarray, cfg: PowderConfi
 
 
 def bed_rows(bed, col_x: np.ndarray, gap: np.ndarray, cfg: PowderConfig,
-             dx: float) -> np.ndarray:
+             dx: float, rng: np.random.Generator) -> np.ndarray:
     """Rows of powder particles (int, >= 0) per column for a settled DEM bed, given
     the gap (m) between each column's top face and the recoat plane: the bed's local
     solid fraction (:func:`bed_solid_fraction`) times the gap, over dx (the packing's
-    rule, :func:`layer_rows`, with the fraction measured on the bed)."""
+    rule, :func:`layer_rows`, with the fraction measured on the bed), rounded by
+    :func:`whole_rows` with draws from ``rng``."""
     phi = bed_solid_fraction(bed, col_x, gap, cfg, dx)
-    return np.rint(phi * np.maximum(gap, 0.0) / dx).astype(np.int64)
+    return whole_rows(rng, phi * np.maximum(gap, 0.0) / dx)
 
 
 def deposit(rng: np.random.Generator, parts, gap: np.ndarray, recoat_level: float, layer: int,
@@ -178,4 +215,4 @@ def deposit(rng: np.random.Generator, parts, gap: np.ndarray, recoat_level: floa
     bed = settle_layer(rng, sx, sz, sr, recoat_level, track_length, cfg, density, parts.dx,
                        layer=layer, closed_box=cfg.side_walls == "hold",
                        max_steps=max_dem_steps)
-    return bed_rows(bed, parts.col_x, gap, cfg, parts.dx), bed
+    return bed_rows(bed, parts.col_x, gap, cfg, parts.dx, rng), bed

@@ -361,7 +361,7 @@ class ThermalPlant:
             d, l, tp = melt_pool_sample(parts.H, self.mat, parts.ix, parts.iz, parts.kind)
             depth[i], length[i], peak[i] = d * parts.dx, l * parts.dx, tp
             dl, ll = melt_pool_liquidus(parts.H, self.mat, self.mat[MAT_HL], parts.ix, parts.iz,
-                                        parts.kind)
+                                        parts.kind, parts.z, parts.z0, parts.dx)
             depth_liq[i], length_liq[i] = dl * parts.dx, ll * parts.dx
             self._clock["segment_measures"] += time.perf_counter() - t_measure
             if self.segment_callback is not None:

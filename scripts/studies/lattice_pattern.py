@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.evaluate import evaluate_agents, floors
-from agents.protocol import detrend
+from agents.protocol import bootstrap_mean, detrend
+from lpbf_env.versions import plant_version
 
 PLANTS = {
     "dx 7 um, t 25 um": {"dx": 7e-6, "layer_thickness": 25e-6},
@@ -43,36 +44,78 @@ def detrended(layer_means: np.ndarray, first: int = 2, last: int = 10) -> tuple[
     return float(np.sqrt(np.mean(resid**2))), lag1
 
 
+def alternation(layer_means: np.ndarray, first: int = 2, last: int = 10) -> dict:
+    """The period-2 part of the pattern, seed by seed: for each seed, the mean over layers
+    ``first``-``last`` of (-1)^k times its layer-mean depth minus a quadratic trend (m;
+    k the layer index), then the mean over seeds with its percentile bootstrap interval.
+    Unlike the lag-1 autocorrelation of the seed mean (scale-free: for pure noise over 9
+    layers, quadratic detrend, it averages -0.33 with a standard deviation of 0.24, so
+    |lag-1| < 0.3 holds for 43 % of patternless plants), its interval shrinks with the
+    seeds, and an interval containing zero says that no alternation is resolved."""
+    per_seed = []
+    for x in np.asarray(layer_means, dtype=float):
+        resid = detrend(x[first - 1:last])[0]
+        per_seed.append(float(np.mean(resid * (-1.0) ** np.arange(first, last + 1))))
+    return bootstrap_mean(per_seed)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--processes", type=int, default=2)
     ap.add_argument("--out", default="runs/lattice_pattern")
     ap.add_argument("--json", default="docs/figures/lattice_pattern.json")
+    ap.add_argument("--plants", default="all",
+                    help="'default' (t = 25 um at dx = 7 and 10 um, the target's plants) or 'all'")
+    ap.add_argument("--rescore", action="store_true",
+                    help="score the prints already cached in --out/episodes, whatever code "
+                         "revision made them (no printing)")
     args = ap.parse_args()
-    fids = {name: {"fidelity": "thermal", **kw} for name, kw in PLANTS.items()}
-    res = evaluate_agents({"open loop 125 W": "open-loop:125"}, geometries=("brick",),
-                          seeds=range(args.seeds), fidelities=fids, processes=args.processes,
-                          out=Path(args.out), layers=(3, 10), n_layers=10)
+    if args.plants not in ("all", "default"):
+        raise SystemExit(f"--plants: choose 'all' or 'default', got {args.plants!r}")
+    plants = {name: kw for name, kw in PLANTS.items()
+              if args.plants == "all" or kw["layer_thickness"] == 25e-6}
+    fids = {name: {"fidelity": "thermal", **kw} for name, kw in plants.items()}
+    if args.rescore:
+        episodes, revisions = [], set()
+        for f in sorted((Path(args.out) / "episodes").glob("*.json")):
+            cached = json.loads(f.read_text())
+            if cached["key"]["fidelity"] in fids and cached["key"]["seed"] < args.seeds:
+                episodes.append(cached["result"])
+                revisions.add(cached["key"]["code_revision"])
+        print(f"rescoring {len(episodes)} cached prints, code revisions {sorted(revisions)}")
+        res = {"episodes": episodes}
+    else:
+        res = evaluate_agents({"open loop 125 W": "open-loop:125"}, geometries=("brick",),
+                              seeds=range(args.seeds), fidelities=fids,
+                              processes=args.processes, out=Path(args.out), layers=(3, 10),
+                              n_layers=10)
     fl = {f["plant"]: f for f in floors(res["episodes"], (3, 10))}
     rows = []
     print(f"{'plant':<28} {'t/dx':>5} {'RMS l2-10 (um)':>15} {'lag-1':>6} "
-          f"{'pattern l3-10 (um)':>19} {'floor (um)':>11}")
-    for name, kw in PLANTS.items():
+          f"{'pattern l3-10 (um)':>19} {'floor (um)':>11} {'alternation (um) [95 %]':>24}")
+    for name, kw in plants.items():
         eps = [e for e in res["episodes"] if e["fidelity"] == name]
-        rms, lag1 = detrended(np.array([e["layer_mean_depth_m"] for e in eps]))
+        layer_means = np.array([e["layer_mean_depth_m"] for e in eps])
+        rms, lag1 = detrended(layer_means)
+        alt = alternation(layer_means)
         f = fl[name]
         row = {"plant": name, **kw, "rows_per_layer": kw["layer_thickness"] / kw["dx"],
                "detrended_rms_l2_10_m": rms, "lag1_l2_10": lag1,
                "pattern_rms_l3_10_m": f["pattern_rms"], "pattern_lag1_l3_10": f["pattern_lag1"],
-               "floor_layer_m": f["layer"]["value"], "n_seeds": len(eps)}
+               "floor_layer_m": f["layer"]["value"], "n_seeds": len(eps),
+               "alternation_m": alt}
         rows.append(row)
         print(f"{name:<28} {row['rows_per_layer']:5.2f} {rms * 1e6:15.2f} {lag1:+6.2f} "
-              f"{f['pattern_rms'] * 1e6:19.2f} {f['layer']['value'] * 1e6:11.2f}")
+              f"{f['pattern_rms'] * 1e6:19.2f} {f['layer']['value'] * 1e6:11.2f} "
+              f"{alt['mean'] * 1e6:+8.2f} [{alt['lo'] * 1e6:+.2f}, {alt['hi'] * 1e6:+.2f}]")
     Path(args.json).write_text(json.dumps({
         "rows": rows, "target": "RMS <= 0.3 um and |lag-1| < 0.3 (layers 2-10)",
+        "lag1_null": "pure noise, 9 layers, quadratic detrend: mean -0.33, sd 0.24, "
+                     "P(|lag-1| < 0.3) = 0.43 (100,000 draws)",
+        "plant_version": plant_version("thermal"),
         "command": "python scripts/studies/lattice_pattern.py --processes "
-                   f"{args.processes} --out {args.out}"}, indent=1))
+                   f"{args.processes} --out {args.out} --plants {args.plants}"}, indent=1))
 
 
 if __name__ == "__main__":

@@ -266,7 +266,8 @@ def rosenthal_melt_pool(dx: float = 7e-6, power: float = 125.0, t_iso: float = 1
     if not inside.any():
         raise RuntimeError("no particle above t_iso: move t_iso or refine")
     d_box = float(parts.iz[inside].max() - parts.iz[inside].min() + 1) * dx
-    d_liq, _ = melt_pool_liquidus(parts.H, mat, h_thr, parts.ix, parts.iz, parts.kind)
+    d_liq, _ = melt_pool_liquidus(parts.H, mat, h_thr, parts.ix, parts.iz, parts.kind,
+                                  parts.z, parts.z0, dx)
     d_liq = float(d_liq) * dx
     d_exact = rosenthal_depth_exact(q_line, speed, beam_radius, t_iso, t0, material)
     return {"dx": dx, "depth_exact": d_exact, "depth_box": d_box, "depth_liquidus": d_liq,
