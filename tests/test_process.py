@@ -41,3 +41,25 @@ def test_melt_pool_forms_every_layer_at_100_W():
     depth = np.array([r.mean_depth for r in layers])
     print("100 W layer-mean depth (um):", np.round(depth * 1e6, 1))
     assert np.all(depth > 0)
+
+
+@pytest.mark.slow
+def test_no_layer_to_layer_pattern_at_dx_10_um():
+    """The issue's target at dx = 10 um (2.5 rows per layer, where the lattice pattern was
+    largest: 1.66 um, lag-1 -0.86 on thermal-1): open loop 125 W, seeds 0-9, the seed-mean
+    layer-mean depth over layers 2-10 less a quadratic has RMS at most 0.3 um, and its
+    period-2 component, seed by seed, has a bootstrap interval containing zero
+    (docs/plant.md)."""
+    from agents.protocol import bootstrap_mean, detrend
+
+    means = []
+    for seed in range(10):
+        plant = ThermalPlant(make_config(dx=10e-6, n_layers=10))
+        plant.reset(seed)
+        means.append([plant.print_layer(np.full(40, 125.0)).mean_depth for _ in range(10)])
+    means = np.array(means)
+    resid = detrend(means.mean(axis=0)[1:10])[0]
+    assert np.sqrt(np.mean(resid**2)) <= 0.3e-6
+    sign = (-1.0) ** np.arange(2, 11)
+    alt = bootstrap_mean([np.mean(detrend(m[1:10])[0] * sign) for m in means])
+    assert alt["lo"] < 0.0 < alt["hi"]
