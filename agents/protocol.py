@@ -169,6 +169,22 @@ def detrend(x: np.ndarray) -> tuple[np.ndarray, int, float]:
     return resid, max(n - (deg + 1), 1), lag1
 
 
+def alternation(layer_means: np.ndarray, first: int = 2, last: int = 10
+                ) -> dict[str, Any]:
+    """The period-2 part of the pattern, seed by seed: for each seed, the mean over layers
+    ``first``-``last`` of (-1)^k times its layer-mean depth minus a quadratic trend (m;
+    k the layer index), then the mean over seeds with its percentile bootstrap interval.
+    Unlike the lag-1 autocorrelation of the seed mean (scale-free: for pure noise over 9
+    layers, quadratic detrend, it averages -0.33 with a standard deviation of 0.24, so
+    |lag-1| < 0.3 holds for 43 % of patternless plants), its interval shrinks with the
+    seeds, and an interval containing zero says that no alternation is resolved."""
+    per_seed = []
+    for x in np.asarray(layer_means, dtype=float):
+        resid = detrend(x[first - 1:last])[0]
+        per_seed.append(float(np.mean(resid * (-1.0) ** np.arange(first, last + 1))))
+    return bootstrap_mean(per_seed)
+
+
 def floor(depths: Sequence[np.ndarray], powers: Sequence[np.ndarray], target: float,
           layers: tuple[int, int] = (3, 10), n_boot: int = N_BOOT, seed: int = 0
           ) -> dict[str, Any]:
@@ -263,5 +279,5 @@ def compare_arms(episodes: Sequence[Mapping[str, Any]], layers: tuple[int, int],
     return out
 
 
-__all__ = ["AGGREGATION", "LEVEL", "N_BOOT", "bootstrap_mean", "compare_arms", "detrend",
-           "floor", "paired", "print_scores", "score_table", "window_rows"]
+__all__ = ["AGGREGATION", "LEVEL", "N_BOOT", "alternation", "bootstrap_mean", "compare_arms",
+           "detrend", "floor", "paired", "print_scores", "score_table", "window_rows"]

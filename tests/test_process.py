@@ -50,7 +50,7 @@ def test_no_layer_to_layer_pattern_at_dx_10_um():
     layer-mean depth over layers 2-10 less a quadratic has RMS at most 0.3 um, and its
     period-2 component, seed by seed, has a bootstrap interval containing zero
     (docs/plant.md)."""
-    from agents.protocol import bootstrap_mean, detrend
+    from agents.protocol import alternation, detrend
 
     means = []
     for seed in range(10):
@@ -60,6 +60,5 @@ def test_no_layer_to_layer_pattern_at_dx_10_um():
     means = np.array(means)
     resid = detrend(means.mean(axis=0)[1:10])[0]
     assert np.sqrt(np.mean(resid**2)) <= 0.3e-6
-    sign = (-1.0) ** np.arange(2, 11)
-    alt = bootstrap_mean([np.mean(detrend(m[1:10])[0] * sign) for m in means])
+    alt = alternation(means)
     assert alt["lo"] < 0.0 < alt["hi"]

@@ -113,3 +113,17 @@ def test_rollout_resets_the_agent_and_history_is_bounded(monkeypatch):
         agent.act(np.array([600.0 + k]), {"next_mask": np.ones(N, dtype=bool)})
     assert len(agent.history) == 5 and agent.history[-1]["theta"] == 611.0
     assert MAX_HISTORY >= 1000
+
+
+def test_alternation_resolves_a_shared_period_two_pattern_and_not_noise():
+    """A +-0.5 um alternation every seed shares is found (interval off zero, value about
+    +0.5 um with the sign of layer 2); white noise of 1 um alone leaves an interval on
+    zero. The check can fail: the same noise with the pattern added is resolved."""
+    rng = np.random.default_rng(0)
+    layers = np.arange(1, 11)
+    trend = 25e-6 + 0.4e-6 * layers
+    noise = rng.normal(0.0, 1e-6, (10, 10))
+    quiet = protocol.alternation(trend + noise)
+    assert quiet["lo"] < 0.0 < quiet["hi"]
+    loud = protocol.alternation(trend + noise + 0.5e-6 * (-1.0) ** layers)
+    assert loud["lo"] > 0.0 and abs(loud["mean"] - 0.5e-6) < 0.3e-6

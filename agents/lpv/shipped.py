@@ -128,8 +128,7 @@ def select_model(env: Any, directory: str | Path | None = None) -> tuple[Path, L
         own = sum(f not in VERSION_FIELDS for f in fields)
         return own, len(fields) - own, item[0].name
 
-    path, model = min(models.items(), key=rank)
-    own, n_version, _ = rank((path, model))
+    (own, n_version, _), path, model = min((rank(item), *item) for item in models.items())
     # a model that names no plant version is not known to be of this plant
     if own == 0 and (n_version == 0 or isinstance(model.metadata.get("plant_version"), str)):
         return path, model

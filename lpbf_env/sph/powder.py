@@ -148,7 +148,7 @@ def whole_rows(rng: np.random.Generator, rows: np.ndarray) -> np.ndarray:
     "A theory of nonsubtractive dither", IEEE Trans. Signal Process. 48 (2000)
     499-516), so each column receives on average exactly its metal and the part's
     roughness no longer depends on where the plane falls against the rows. The price
-    is a rougher top (standard deviation 6.7-7.0 um against 4.9-5.9 um at dx = 10 um),
+    is a rougher top (standard deviation 6.6-7.1 um against 4.9-5.9 um at dx = 10 um),
     which scales with dx.
 
     Near zero the clip at no rows breaks the balance: a column with r < 1/2 row of

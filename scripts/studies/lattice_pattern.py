@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.evaluate import evaluate_agents, floors
-from agents.protocol import bootstrap_mean, detrend
+from agents.protocol import alternation, detrend
 from lpbf_env.versions import plant_version
 
 PLANTS = {
@@ -42,21 +42,6 @@ def detrended(layer_means: np.ndarray, first: int = 2, last: int = 10) -> tuple[
     over layers ``first``-``last`` (1-based) minus a quadratic in the layer index."""
     resid, _, lag1 = detrend(np.asarray(layer_means, dtype=float).mean(axis=0)[first - 1:last])
     return float(np.sqrt(np.mean(resid**2))), lag1
-
-
-def alternation(layer_means: np.ndarray, first: int = 2, last: int = 10) -> dict:
-    """The period-2 part of the pattern, seed by seed: for each seed, the mean over layers
-    ``first``-``last`` of (-1)^k times its layer-mean depth minus a quadratic trend (m;
-    k the layer index), then the mean over seeds with its percentile bootstrap interval.
-    Unlike the lag-1 autocorrelation of the seed mean (scale-free: for pure noise over 9
-    layers, quadratic detrend, it averages -0.33 with a standard deviation of 0.24, so
-    |lag-1| < 0.3 holds for 43 % of patternless plants), its interval shrinks with the
-    seeds, and an interval containing zero says that no alternation is resolved."""
-    per_seed = []
-    for x in np.asarray(layer_means, dtype=float):
-        resid = detrend(x[first - 1:last])[0]
-        per_seed.append(float(np.mean(resid * (-1.0) ** np.arange(first, last + 1))))
-    return bootstrap_mean(per_seed)
 
 
 def main() -> None:
