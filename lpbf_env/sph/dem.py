@@ -118,7 +118,7 @@ CHUNK_WORK = 2_000_000
 """Grain-steps per Numba call of the settling (a fraction of a second): Ctrl-C is handled
 between two calls."""
 
-OK, SETTLED, NOT_SETTLED = 0, 1, 2
+OK, SETTLED, NOT_SETTLED, DIVERGED = 0, 1, 2, 3
 
 
 class SettlingError(RuntimeError):
@@ -144,6 +144,19 @@ def hertz_contact_time(m_eff: float, r_eff: float, e_eff: float, v: float) -> fl
     """Duration (s) of an undamped Hertz impact at speed ``v`` (m/s):
     2.87 (m*^2 / (R* E*^2 v))^(1/5) (Johnson 1985)."""
     return 2.87 * (m_eff ** 2 / (r_eff * e_eff ** 2 * v)) ** 0.2
+
+
+def verlet_dt_limit(m_eff: float, r_eff: float, e_eff: float, v: float) -> float:
+    """Computed stability limit (s) of the velocity-Verlet step on a Hertz impact at ``v``
+    (m/s): 2 / omega_max, omega_max^2 = (dF/d delta) / m* at the largest overlap of the
+    undamped impact, delta_max = (5 m* v^2 / (4 k))^(2/5), F = k delta^(3/2),
+    k = 4/3 E* sqrt(R*). Verlet is stable on a harmonic oscillator for omega dt < 2
+    (Hairer, Lubich and Wanner 2003, Acta Numerica 12:399); the contact is that oscillator
+    linearised where it is stiffest. The plant's step t_c / 20 is 0.10 of it (t_c = 2.02 x
+    the limit, whatever m*, R*, E* and v)."""
+    k = 4.0 / 3.0 * e_eff * math.sqrt(r_eff)
+    delta = (5.0 * m_eff * v * v / (4.0 * k)) ** 0.4
+    return 2.0 / math.sqrt(1.5 * k * math.sqrt(delta) / m_eff)
 
 
 @dataclass
@@ -398,12 +411,13 @@ def _sorted_rims(rim_ptr, rim_bx, rim_bz):
 
 @nb.njit(cache=True)
 def _run_chunk(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_rim, sx,
-               sz, sr, estar, alpha, g, dt, step, step_end, guard_steps, ke_tol, walls, x_lo,
-               x_hi, hist, fx, fz, tq, order, wx, wz, rim_r, contacts, max_ov, ke, deleted):
+               sz, sr, estar, alpha, g, dt, step, step_end, guard_steps, ke_tol, ke_max, walls,
+               x_lo, x_hi, hist, fx, fz, tq, order, wx, wz, rim_r, contacts, max_ov, ke,
+               deleted):
     """Velocity-Verlet steps ``step`` .. ``step_end`` of :func:`_run` (forces ``fx, fz,
     tq`` of the current state given, and left for the next chunk). Returns (status:
-    OK to go on, SETTLED, or NOT_SETTLED on a non-finite energy; step, contacts, ke,
-    max overlap, deleted)."""
+    OK to go on, SETTLED, or DIVERGED on a non-finite kinetic energy or one above
+    ``ke_max`` (J, all grains); step, contacts, ke, max overlap, deleted)."""
     n = x.shape[0]
     while step < step_end:
         for i in range(n):
@@ -440,17 +454,23 @@ def _run_chunk(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_
                 if alive[i]:
                     ke += 0.5 * m[i] * (vx[i] * vx[i] + vz[i] * vz[i])
                     na += 1
+            if not np.isfinite(ke) or ke > ke_max:
+                return DIVERGED, step, contacts, ke / max(na, 1), max_ov, deleted
             ke = ke / max(na, 1)
-            if not np.isfinite(ke):
-                return NOT_SETTLED, step, contacts, ke, max_ov, deleted
             if step >= guard_steps and ke < ke_tol:
                 return SETTLED, step, contacts, ke, max_ov, deleted
     return OK, step, contacts, ke, max_ov, deleted
 
 
 def _run(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_rim, sx, sz, sr,
-         estar, alpha, g, dt, max_steps, guard_steps, ke_tol, walls, x_lo, x_hi, hist):
+         estar, alpha, g, dt, max_steps, guard_steps, ke_tol, walls, x_lo, x_hi, hist,
+         ke_max=math.inf):
     """Velocity-Verlet DEM until settled or ``max_steps``.
+
+    ``ke_max`` (J): the divergence guard, the largest translational kinetic energy of all
+    grains together that the run may reach (the contacts only dissipate and the walls
+    store no energy, so the kinetic energy cannot exceed the potential energy the grains
+    started with); above it, or on a non-finite value, the run stops with DIVERGED.
 
     ``hist`` (k, 6), if k > 0, records per step for grain 0: t, z, vz, x, vx,
     elastic energy (J). Returns (status, steps, contacts, ke per grain J,
@@ -478,7 +498,7 @@ def _run(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_
         status, step, contacts, ke, max_ov, deleted = _run_chunk(
             x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_rim, sx, sz,
             sr, estar, alpha, g, dt, step, min(max_steps, step + per_call), guard_steps, ke_tol,
-            walls, x_lo, x_hi, hist, fx, fz, tq, order, wx, wz, rim_r, contacts, max_ov, ke,
+            ke_max, walls, x_lo, x_hi, hist, fx, fz, tq, order, wx, wz, rim_r, contacts, max_ov, ke,
             deleted)
         if status != OK:
             return status, step, contacts, ke, max_ov, deleted
@@ -557,7 +577,7 @@ def settle_layer(rng: np.random.Generator, surface_x: np.ndarray, surface_z: np.
                  surface_r: np.ndarray, recoat_level: float, track_length: float,
                  cfg: PowderConfig, density: float, particle_spacing: float, layer: int = 0,
                  closed_box: bool = False, record: int = 0,
-                 max_steps: int | None = None) -> Bed:
+                 max_steps: int | None = None, dt: float | None = None) -> Bed:
     """Rain, settle and recoat one powder layer.
 
     Args:
@@ -578,6 +598,8 @@ def settle_layer(rng: np.random.Generator, surface_x: np.ndarray, surface_z: np.
         max_steps: cap on the DEM steps ``settle_time`` may take (default
             :attr:`lpbf_env.budget.WorkLimits.max_dem_steps` of the default limits);
             above it a ``ValueError`` naming the fields is raised before any step.
+        dt: a forced DEM step (s) in place of t_c / ``contact_steps`` (verification
+            of the step's limit, :mod:`lpbf_env.sph.verification.step_limits`).
 
     Returns:
         the settled :class:`Bed` (grains below the recoat plane, inside the walls).
@@ -586,6 +608,8 @@ def settle_layer(rng: np.random.Generator, surface_x: np.ndarray, surface_z: np.
         ValueError: on a recoat plane at or below the part everywhere (no room for
             powder), non-physical contact parameters, or a step bound over ``max_steps``.
         SettlingError: if the bed does not settle within ``cfg.settle_time``.
+        StabilityError: if the run diverges: the grains' kinetic energy becomes
+            non-finite or exceeds the potential energy they were rained with.
     """
     import time
 
@@ -633,7 +657,10 @@ def settle_layer(rng: np.random.Generator, surface_x: np.ndarray, surface_z: np.
     a_s = float(sr.min())
     tc = min(hertz_contact_time(mmin / (1.0 + lever), a_rim * a_s / (a_rim + a_s), estar, v_imp),
              hertz_contact_time(0.5 * mmin, 0.5 * rmin, estar, v_imp))
-    dt = tc / cfg.contact_steps
+    if dt is None:
+        dt = tc / cfg.contact_steps
+    elif not (isinstance(dt, float) and math.isfinite(dt) and dt > 0.0):
+        raise ValueError(f"dt={dt!r} must be a positive finite float (s)")
     if max_steps is None:
         from ..budget import DEFAULT_LIMITS
 
@@ -651,9 +678,23 @@ def settle_layer(rng: np.random.Generator, surface_x: np.ndarray, surface_z: np.
     guard = int(math.ceil(math.sqrt(2.0 * drop / GRAVITY) / dt))
     ke_tol = cfg.ke_tolerance * float(m.mean()) * GRAVITY * float(diam.mean())
     hist = np.zeros((record, 6))
+    # the divergence guard: the potential energy (J) the grains were rained with, above the
+    # part's lowest point; frictionless damped contacts and walls cannot give more
+    ke_max = GRAVITY * float(np.sum(m * (z - float(top.min()) + r)))
     status, steps, contacts, ke, max_ov, deleted = _run(
         x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_rim, sx, sz, sr,
-        estar, alpha, GRAVITY, dt, max_steps, guard, ke_tol, closed_box, 0.0, track_length, hist)
+        estar, alpha, GRAVITY, dt, max_steps, guard, ke_tol, closed_box, 0.0, track_length, hist,
+        ke_max)
+    if status == DIVERGED:
+        from .stability import StabilityError
+
+        raise StabilityError(
+            f"layer {layer}: the powder bed's DEM diverged at step {steps} (t = "
+            f"{steps * dt:.3e} s): kinetic energy per grain {ke:.3e} J, above the "
+            f"{ke_max / n:.3e} J per grain the grains were rained with (or not finite); "
+            f"time step dt = {dt:.3e} s against the Hertz contact time t_c = {tc:.3e} s "
+            f"(dt / t_c = {dt / tc:.3g}; the plant takes 1 / contact_steps = "
+            f"{1.0 / cfg.contact_steps:.3g})")
     if status != SETTLED:
         raise SettlingError(
             f"layer {layer}: the powder bed did not settle within settle_time = "
@@ -694,10 +735,12 @@ def area_fraction(bed: Bed, x_lo: float, x_hi: float, z_lo: float, z_hi: float,
 
 
 def normal_impact(cfg: PowderConfig, density: float, v_impact: float,
-                  surface_radius: float = 3.5e-6, gravity: float = 0.0) -> dict:
+                  surface_radius: float = 3.5e-6, gravity: float = 0.0,
+                  dt: float | None = None) -> dict:
     """One grain of ``cfg.grain_diameter`` hitting a fixed surface particle head-on at
     ``v_impact`` (m/s) with its bottom rim particle (radius ``surface_radius``), with
-    the plant's contact law and time step; the analytic check (m* = grain mass,
+    the plant's contact law and time step (or the forced step ``dt``, s, run for the
+    same four contact times); the analytic check (m* = grain mass,
     R* = surface_radius / 2).
 
     Returns the measured restitution (rebound speed over impact speed), the
@@ -712,8 +755,11 @@ def normal_impact(cfg: PowderConfig, density: float, v_impact: float,
     a = surface_radius  # rim particles as large as the surface's
     reff = 0.5 * a
     tc = hertz_contact_time(m, reff, estar, v_impact)
-    dt = tc / cfg.contact_steps
-    n_steps = 4 * cfg.contact_steps
+    if dt is None:
+        dt = tc / cfg.contact_steps
+        n_steps = 4 * cfg.contact_steps
+    else:
+        n_steps = max(4, math.ceil(4.0 * tc / dt))
     rim = rim_particles(r, 2.0 * a)
     bottom = float(-rim[:, 1].max())  # the rim's lowest particle lies at -bottom on the axis
     x = np.zeros(1)

@@ -16,9 +16,10 @@ the next step share one pass over the particles
 the next step then reads), and only the particles the source and the losses change
 afterwards (the columns under the beam, the columns' top particles) are recomputed:
 the same values as two passes, bit for bit, at one pass. Every
-``check_every`` steps the temperatures are checked (finite, not below
-``t_lo``, not above ``t_hi``); the first offending particle stops the run and
-is returned to the caller, which raises :class:`.stability.StabilityError`.
+``check_every`` steps, and once more on the state a call returns, the temperatures
+are checked (finite, not below ``t_lo``, not above ``t_hi``); the first offending
+particle stops the run and is returned to the caller, which raises
+:class:`.stability.StabilityError`.
 """
 
 from __future__ import annotations
@@ -122,6 +123,13 @@ def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx
             trace[trace_pos, 4] = x_laser0 + speed * (s + 1) * dt
             trace_pos += 1
     _into_callers(swapped, Ta, ka, kinda, T, k, kind)
+    # the state the call returns is checked too: a run shorter than ``check_every``, or
+    # one whose last steps fall between two checks, would otherwise hand on a
+    # non-finite field unnoticed
+    if check_every > 0:
+        status, bad = _check(T, kind, t_lo, t_hi)
+        if status != OK:
+            return status, bad, step0 + n_steps, trace_pos
     return OK, -1, step0 + n_steps, trace_pos
 
 

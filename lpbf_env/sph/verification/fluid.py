@@ -184,6 +184,36 @@ def laplace_square(n: int = 20, side: float = 1.0, sigma: float = 1.0, rho0: flo
             "steps_by_limit": dict(st.steps_by_limit)}
 
 
+def molten_grain(surface_model: str, dx: float = 7e-6, sound_speed: float | None = None,
+                 wall_half: int = 25, wall_rows: int = 3, **overrides) -> FlowState:
+    """The flow state of :func:`grain_on_wall`: a molten 40 um grain of 304L (the
+    particles of :func:`lpbf_env.sph.grains.grain_particles` at spacing ``dx``, m) just
+    touching a flat solid wall of ``2 wall_half + 1`` x ``wall_rows`` particles, 1800 K,
+    no gravity, no Marangoni, otherwise the plant's liquid with ``surface_model``,
+    c0 = ``sound_speed`` (m/s; None: the plant's) and ``overrides`` (fields of
+    :class:`lpbf_env.sph.fluid.FluidParams`)."""
+    from ..grains import grain_particles
+
+    r = 20e-6
+    off = grain_particles(r, dx)
+    i, k = np.meshgrid(np.arange(-wall_half, wall_half + 1), np.arange(-wall_rows, 0),
+                       indexing="ij")
+    x = np.concatenate([off[:, 0], i.ravel() * dx])
+    z = np.concatenate([off[:, 1] + r + 0.5 * dx, (k.ravel() + 0.5) * dx])
+    n_d = off.shape[0]
+    rho0 = MaterialConfig().density
+    mass = np.concatenate([np.full(n_d, rho0 * np.pi * r * r / n_d),
+                           np.full(i.size, rho0 * dx * dx)])
+    phase = np.concatenate([np.full(n_d, FLUID), np.full(i.size, WALL)]).astype(np.int8)
+    return FlowState(x=x, z=z, mass=mass, phase=phase, dx=dx, h=H_OVER_DX * dx,
+                     params=lab_params(dsigma_dT=0.0, gravity=(0.0, 0.0),
+                                       surface_model=surface_model,
+                                       **({} if sound_speed is None
+                                          else {"sound_speed": sound_speed}), **overrides),
+                     T=np.full(x.size, 1800.0), fof=np.ones(x.size),
+                     bounds=(-1e-3, 1e-3, -1e-3, 1e-3))
+
+
 def grain_on_wall(surface_model: str, t_end: float = 30e-6, sound_speed: float | None = None,
                   wall_half: int = 25, wall_rows: int = 3, **overrides) -> dict:
     """A molten 40 um grain of 304L resting on a flat solid wall (dx = 7 um, 1800 K, no
@@ -195,26 +225,7 @@ def grain_on_wall(surface_model: str, t_end: float = 30e-6, sound_speed: float |
     :class:`lpbf_env.sph.fluid.FluidParams`. Returns the speed (m/s) and height (m) of the grain's
     centre of mass (it starts at 23.5 um), its lowest particle (m), the
     puddle's width (m) and the final positions (m)."""
-    from ..grains import grain_particles
-
-    dx, r = 7e-6, 20e-6
-    off = grain_particles(r, dx)
-    i, k = np.meshgrid(np.arange(-wall_half, wall_half + 1), np.arange(-wall_rows, 0),
-                       indexing="ij")
-    x = np.concatenate([off[:, 0], i.ravel() * dx])
-    z = np.concatenate([off[:, 1] + r + 0.5 * dx, (k.ravel() + 0.5) * dx])
-    n_d = off.shape[0]
-    rho0 = MaterialConfig().density
-    mass = np.concatenate([np.full(n_d, rho0 * np.pi * r * r / n_d),
-                           np.full(i.size, rho0 * dx * dx)])
-    phase = np.concatenate([np.full(n_d, FLUID), np.full(i.size, WALL)]).astype(np.int8)
-    st = FlowState(x=x, z=z, mass=mass, phase=phase, dx=dx, h=H_OVER_DX * dx,
-                   params=lab_params(dsigma_dT=0.0, gravity=(0.0, 0.0),
-                                     surface_model=surface_model,
-                                     **({} if sound_speed is None
-                                        else {"sound_speed": sound_speed}), **overrides),
-                   T=np.full(x.size, 1800.0), fof=np.ones(x.size),
-                   bounds=(-1e-3, 1e-3, -1e-3, 1e-3))
+    st = molten_grain(surface_model, 7e-6, sound_speed, wall_half, wall_rows, **overrides)
     run(st, t_end)
     fl = st.fluid
     u = np.average(st.u[fl], weights=st.mass[fl])
