@@ -39,12 +39,17 @@ from lpbf_env.plots import plot_layer_averages, plot_time_series, save_figure
 from lpbf_env.rollout import EpisodeRecord, run_episode
 from lpbf_env.sph.stability import StabilityError
 from lpbf_env.warmup import warm_kernels
+from lpbf_env.wrappers import ThetaNoise
 
 
 def make_env(geometry: str = "brick", **overrides: Any) -> gym.Env:
-    """``gym.make`` of the env of ``geometry`` with ``max_episode_steps = n_layers``."""
+    """``gym.make`` of the env of ``geometry`` with ``max_episode_steps = n_layers``;
+    ``theta_noise`` (K, a standard deviation) wraps it in
+    :class:`lpbf_env.wrappers.ThetaNoise` (sensor noise on the observed theta)."""
+    noise = overrides.pop("theta_noise", None)
     n_layers = int(overrides.get("n_layers", 10))
-    return gym.make(ENV_IDS[geometry], max_episode_steps=n_layers, **overrides)
+    env = gym.make(ENV_IDS[geometry], max_episode_steps=n_layers, **overrides)
+    return env if noise is None else ThetaNoise(env, noise)
 
 
 def compare(agents: Mapping[str, Any], geometry: str = "brick", seed: int = 0,
@@ -62,13 +67,20 @@ def compare(agents: Mapping[str, Any], geometry: str = "brick", seed: int = 0,
 
 _NAMES = ("mpc", "mpc-fast", "mpc-daqp", "mpc-cvxpy", "mpc-paper", "nominal", "open-loop", "rl")
 _MODEL_NAMES = ("mpc", "mpc-fast", "mpc-daqp", "mpc-cvxpy", "mpc-paper", "nominal")
+FAILURES = ("primary", "all")
+"""``fail=`` of an MPC spec: an injected failure of every solve of the primary solver
+(the chain then takes the other solver), or of every solver (the chain then takes the
+last good plan, else the nominal power)."""
 _OPTIONS: dict[str, tuple[str, ...] | None] = {"estimator": ESTIMATORS,
-                                                "measurement_std": None, "process_std": None}
-"""Options of a model-based spec: the estimator, and the bias filter's noise figures
-(m, overriding the model's ``bias_noise``; None: a number)."""
+                                                "measurement_std": None, "process_std": None,
+                                                "fail": FAILURES}
+"""Options of a model-based spec: the estimator, the bias filter's noise figures
+(m, overriding the model's ``bias_noise``; None: a number) and, for an MPC, an injected
+solver failure (:data:`FAILURES`)."""
 _SPEC_HELP = ("use mpc[:model], mpc-daqp[:model], mpc-cvxpy[:model], mpc-paper[:model], "
               "nominal[:model], open-loop[:W] or rl[:policy dir]; an MPC or nominal agent "
-              "optionally with ?estimator=kalman|off,measurement_std=<m>,process_std=<m>")
+              "optionally with ?estimator=kalman|off,measurement_std=<m>,process_std=<m>; "
+              "an MPC with fail=primary|all (an injected solver failure)")
 
 
 def _parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
@@ -110,7 +122,31 @@ def _parse_spec(spec: str) -> tuple[str, str, dict[str, str]]:
         options[key] = value
     if name == "mpc-paper" and options.get("estimator", "off") != "off":
         raise ValueError(f"agent spec {spec!r}: mpc-paper is the MPC without an estimator")
+    if name == "nominal" and "fail" in options:
+        raise ValueError(f"agent spec {spec!r}: fail= is for an MPC (nominal runs no solver)")
     return name, arg, options
+
+
+class InjectedSolverFailure(RuntimeError):
+    """The failure ``fail=`` injects into an MPC's solves."""
+
+
+def inject_solver_failure(agent: LPVMPCAgent, which: str) -> LPVMPCAgent:
+    """Make ``agent``'s solves fail (:data:`FAILURES`): ``"primary"`` every solve of its
+    own solver, ``"all"`` every solve; through the seam :meth:`LPVMPCAgent._solve`, so
+    the agent's fallback chain handles them as it would a real failure."""
+    if which not in FAILURES:
+        raise ValueError(f"fail={which!r}; choose one of {FAILURES}")
+    solve = agent._solve
+
+    def failing(theta, delta, mask, solver=None):
+        if which == "all" or (solver or agent.solver) == agent.solver:
+            raise InjectedSolverFailure(f"injected failure of the {solver or agent.solver} "
+                                        "solve")
+        return solve(theta, delta, mask, solver)
+
+    agent._solve = failing
+    return agent
 
 
 def make_agent(spec: str, env: gym.Env | None = None) -> Any:
@@ -124,7 +160,8 @@ def make_agent(spec: str, env: gym.Env | None = None) -> Any:
       with the same estimate (:class:`agents.nominal.NominalAgent`);
     - each of these with ``":<model .npz>"``, ``"?estimator=kalman|off"`` and the bias
       filter's noise figures ``"?measurement_std=<m>,process_std=<m>"`` (over the
-      model's ``bias_noise``);
+      model's ``bias_noise``); an MPC with ``"?fail=primary|all"``, an injected solver
+      failure (:func:`inject_solver_failure`);
     - ``"open-loop"`` or ``"open-loop:<W>"`` (125 W by default);
     - ``"rl"`` (the shipped policy) or ``"rl:<policy directory>"``.
 
@@ -137,6 +174,7 @@ def make_agent(spec: str, env: gym.Env | None = None) -> Any:
     if name in _MODEL_NAMES:
         noise = {k: float(options.pop(k)) for k in ("measurement_std", "process_std")
                  if k in options}
+        fail = options.pop("fail", None)
         kw: dict[str, Any] = {"model": arg or None, **options}
         if name == "nominal":
             cls: Any = NominalAgent
@@ -156,7 +194,7 @@ def make_agent(spec: str, env: gym.Env | None = None) -> Any:
         if noise:
             agent.set_noise(dataclasses.replace(agent.noise, **noise,
                                                 source=f"agent spec {spec!r}"))
-        return agent
+        return agent if fail is None else inject_solver_failure(agent, fail)
     if name == "open-loop":
         return OpenLoopAgent(float(arg) if arg else 125.0)
     if env is not None:  # a residual policy's base agent is built for the env
@@ -191,8 +229,11 @@ hence a new agent, not the one built before. An MPC is built for each print's en
 def _agent_for(spec: str, digest: str | None, env: gym.Env) -> Any:
     """The agent of ``spec`` for a print on ``env`` (``digest``: the :func:`agent_digest`
     of ``spec``, computed if None and needed); :func:`run_episode` resets it."""
-    if _parse_spec(spec)[0] in _MODEL_NAMES:
-        return make_agent(spec, env)  # built for the print's env (its plant's model)
+    if _parse_spec(spec)[0] in (*_MODEL_NAMES, "rl"):
+        # built for the print's env: a model agent gets its plant's model, a policy is
+        # checked against the env (bounds, layers, plant version) and its residual base
+        # built for it
+        return make_agent(spec, env)
     digest = agent_digest(spec) if digest is None else digest
     if (spec, digest) not in _AGENT_CACHE:
         _AGENT_CACHE[(spec, digest)] = make_agent(spec)
@@ -209,27 +250,33 @@ def run_print(spec: str, geometry: str, env_kwargs: Mapping[str, Any], seed: int
     :param digest: the :func:`agent_digest` of ``spec`` (computed if None).
     :param stop_on: exceptions of the plant that end the print (its finished layers
         count) instead of propagating; by default a diverging plant.
-    :return: the record, the agent, the wall time of every ``act`` call (s) and the
-        env's :class:`lpbf_env.config.ProcessConfig`.
+    :return: the record, the agent, the wall time of every ``act`` call (s), the
+        env's :class:`lpbf_env.config.ProcessConfig` and the warnings the agent and the
+        print issued (``"Category: message"``, each once, in order).
     """
-    env = make_env(geometry, **env_kwargs)
-    agent = _agent_for(spec, digest, env)
-    timed = _TimedAgent(agent)
-    try:
-        rec = run_episode(env, timed, seed=seed, label=label or spec, progress=progress,
-                          stop_on=stop_on)
-    finally:
-        env.close()
-    return rec, agent, timed.times, env.unwrapped.cfg.process
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = make_env(geometry, **env_kwargs)
+        agent = _agent_for(spec, digest, env)
+        timed = _TimedAgent(agent)
+        try:
+            rec = run_episode(env, timed, seed=seed, label=label or spec, progress=progress,
+                              stop_on=stop_on)
+        finally:
+            env.close()
+    issued = list(dict.fromkeys(f"{w.category.__name__}: {w.message}" for w in caught))
+    return rec, agent, timed.times, env.unwrapped.cfg.process, issued
 
 
 def episode_result(rec: EpisodeRecord, agent: Any, act_times: Sequence[float], process: Any,
                    label: str, spec: str, geometry: str, fidelity: str,
-                   env_kwargs: Mapping[str, Any], seed: int) -> dict[str, Any]:
+                   env_kwargs: Mapping[str, Any], seed: int,
+                   issued: Sequence[str] = ()) -> dict[str, Any]:
     """The JSON-able result of one print (m, W, J, K, s): per-layer means over the
     laser-on segments of the depth (and of the bounding-box depth ``depth_box`` where the
     plant reports it), power, error, energy, theta, clipped requests, act times; for an
-    LPV-MPC also its fallbacks, clamped layers, solve times and disturbance estimates."""
+    LPV-MPC also its fallbacks, clamped layers, solve times and disturbance estimates; the
+    warnings ``issued`` during the print."""
     power = rec.stack("power").reshape(rec.n_layers, process.n_controls)
     out = {
         "agent": label, "spec": spec, "geometry": geometry, "fidelity": fidelity,
@@ -248,6 +295,7 @@ def episode_result(rec: EpisodeRecord, agent: Any, act_times: Sequence[float], p
         "return": float(np.sum(rec.rewards)),
         "n_layers_planned": int(process.n_layers), "n_layers_done": rec.n_layers,
         "stability_error": rec.error,
+        "warnings": list(issued),
     }
     if rec.infos and all("depth_box" in i for i in rec.infos):
         out["layer_mean_depth_box_m"] = rec.layer_mean("depth_box").tolist()
@@ -308,7 +356,7 @@ def closed_loop_study(geometry: str, dx: float, fidelity: str, solver: str, mode
         "geometry": geometry, "dx": dx, "fidelity": fidelity, "solver": solver,
         "seed": seed, "target_depth_m": target_depth, "layers": list(layers),
         "arms": list(specs), "specs": specs}
-    for label, (rec, agent, _, proc) in runs.items():
+    for label, (rec, agent, _, proc, _) in runs.items():
         summary[label] = tracking_metrics(rec, target_depth)
         summary[label].update(protocol.print_scores(
             rec.stack("depth").reshape(rec.n_layers, proc.n_controls),
@@ -505,10 +553,10 @@ def _episode_job(job: tuple) -> dict[str, Any]:
     label, spec, geometry, fid_label, env_kwargs, seed = job[:6]
     digest = job[6] if len(job) > 6 else None
     # a plant that diverges ends the print; its finished layers count
-    rec, agent, times, process = run_print(spec, geometry, env_kwargs, seed, label=label,
-                                           digest=digest)
+    rec, agent, times, process, issued = run_print(spec, geometry, env_kwargs, seed,
+                                                   label=label, digest=digest)
     return episode_result(rec, agent, times, process, label, spec, geometry, fid_label,
-                          env_kwargs, seed)
+                          env_kwargs, seed, issued)
 
 
 def evaluate_agents(agents: Mapping[str, str], geometries: Sequence[str] = ("brick",),

@@ -1,0 +1,202 @@
+"""Where the controllers fail: every method under every shift, one table.
+
+    python scripts/studies/controller_failures.py --out runs/controller_failures \
+        --json docs/figures/controller_failures.json [--processes 2] [--seeds 0-9]
+
+Open loop 125 W, ``nominal``, the default LPV-MPC and the shipped RL policy print the
+brick on the same seeds (paired) on the default plant (thermal, dx = 7 um) and under
+each shift of :data:`SHIFTS`:
+
+* the overhang (a part the model was identified for; the policy trained on both);
+* absorptivity +-10 % and layer thickness +-20 % against the identified 0.27 and 25 um;
+* Gaussian sensor noise of 50 K on the observed theta (:class:`lpbf_env.wrappers.ThetaNoise`);
+* 25 layers, scored over layers 16-25: theta beyond the 15-layer identification prints,
+  and past the policy's 10 training layers;
+* another plant than the one the agents were built on: the thermal plant at dx = 10 um
+  on the rainfall DEM's powder (the models and policy come from dx = 7 um, seeded
+  packing);
+* an injected failure of the MPC's solver (``mpc?fail=primary``: every solve of the
+  compiled QP fails; ``mpc?fail=all``: every solver fails).
+
+Per method and shift: the layer-mean RMS depth error over the scored layers (mean over
+seeds of the per-print RMS, 95 % bootstrap interval), its paired ratio to the same
+method on the default plant (same seeds and window), the layers whose mean power sits
+within 1 W of a bound, requests outside the bounds (clipped by the env), the layers on
+which the model agents' theta lay outside their model (clamped to its edge), the MPC's
+fallbacks by kind, the warnings issued and the prints the plant stopped. Every print
+goes through the one evaluator (:func:`agents.evaluate.evaluate_agents`; finished
+prints are cached in ``--out/episodes`` and a rerun resumes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from agents import protocol
+from agents.evaluate import evaluate_agents
+from lpbf_env.io import atomic_write, code_version, dumps, utc_now
+
+ARMS = {"open loop 125 W": "open-loop:125", "nominal": "nominal", "LPV-MPC": "mpc",
+        "RL (shipped)": "rl"}
+BASE = {"fidelity": "thermal", "dx": 7e-6}
+SHIPPED = "agents/data/lpv_thermal_dx7.npz"
+"""The shipped model of the default plant."""
+DEFAULT = "default plant"
+
+SHIFTS: dict[str, dict] = {
+    DEFAULT: {},
+    "overhang": {"geometry": "overhang"},
+    "absorptivity -10 % (0.243)": {"env": {"absorptivity": 0.243}},
+    "absorptivity +10 % (0.297)": {"env": {"absorptivity": 0.297}},
+    "layer thickness -20 % (20 um)": {"env": {"layer_thickness": 20e-6}},
+    "layer thickness +20 % (30 um)": {"env": {"layer_thickness": 30e-6}},
+    "theta noise 50 K": {"env": {"theta_noise": 50.0}},
+    "25 layers, scored 16-25": {"env": {"n_layers": 25}, "layers": (16, 25)},
+    "another plant: dx = 10 um, rainfall powder": {
+        "env": {"dx": 10e-6, "powder": "rainfall"},
+        # no model is shipped for this plant: the agents run the dx = 7 um one, named
+        "arms": {**ARMS, "nominal": f"nominal:{SHIPPED}", "LPV-MPC": f"mpc:{SHIPPED}"}},
+    "MPC solver fails (primary)": {"arms": {"LPV-MPC": "mpc?fail=primary"}},
+    "MPC solver fails (every solver)": {"arms": {"LPV-MPC": "mpc?fail=all"}},
+}
+"""Shift label -> ``geometry`` (default brick), ``env`` overrides of the default plant,
+the scored ``layers`` (default 3-10) and the ``arms`` (default :data:`ARMS`)."""
+
+BOUND_MARGIN = 1.0
+"""W: a layer whose mean power lies within this of u_min or u_max sits at a bound."""
+
+
+def run_shift(name: str, spec: dict, seeds: list[int], processes: int, out: Path) -> dict:
+    env = {**BASE, **spec.get("env", {})}
+    n_layers = int(env.pop("n_layers", 10))
+    layers = tuple(spec.get("layers", (3, 10)))
+    res = evaluate_agents(spec.get("arms", ARMS), geometries=[spec.get("geometry", "brick")],
+                          seeds=seeds, fidelities={name: env}, layers=layers,
+                          processes=processes, out=out, n_layers=n_layers)
+    return {"layers": list(layers), "n_layers": n_layers, "episodes": res["episodes"]}
+
+
+def describe(eps: list[dict], layers: tuple[int, int], pmin: float = 100.0,
+             pmax: float = 150.0) -> dict:
+    """What the method did over the prints ``eps`` (one per seed), on the scored layers."""
+    lo, hi = layers
+    at_bound = total = 0
+    clamped = 0
+    fallbacks: Counter = Counter()
+    warned: Counter = Counter()
+    for e in eps:
+        pw = np.asarray(e["layer_mean_power_W"], dtype=float)[lo - 1:hi]
+        at_bound += int(np.sum((pw <= pmin + BOUND_MARGIN) | (pw >= pmax - BOUND_MARGIN)))
+        total += pw.size
+        model = e.get("model") or {}
+        clamped += sum(1 for i in model.get("clamped_layers", []) if lo - 1 <= i < hi)
+        for f in (e.get("mpc") or {}).get("fallbacks", []):
+            if f is not None:
+                fallbacks[f] += 1
+        for w in e.get("warnings", []):
+            warned[w] += 1
+    return {"layers_at_bound": at_bound, "layers_scored": total,
+            "clamped_layers": clamped, "fallbacks": dict(fallbacks),
+            "bound_violations": int(sum(e["n_clipped"] + e["n_forced_off"] for e in eps)),
+            "warnings": dict(warned),
+            "stopped": [{"seed": e["seed"], "layers_done": e["n_layers_done"],
+                         "message": e["stability_error"]} for e in eps
+                        if e.get("stability_error")]}
+
+
+def table(results: dict, seeds: list[int]) -> tuple[list[dict], str]:
+    """The rows (JSON) and the Markdown table of every method under every shift."""
+    def scores(eps, layers):
+        by_seed = {e["seed"]: e for e in eps}
+        return [protocol.print_scores(np.asarray(by_seed[s]["depth_m"]),
+                                      np.asarray(by_seed[s]["power_W"]),
+                                      by_seed[s]["target_depth_m"], layers)["layer_rms"]
+                if s in by_seed else float("nan") for s in seeds]
+
+    base_eps = results[DEFAULT]["episodes"]
+    rows = []
+    for shift, res in results.items():
+        layers = tuple(res["layers"])
+        for arm in dict.fromkeys(e["agent"] for e in res["episodes"]):
+            eps = [e for e in res["episodes"] if e["agent"] == arm]
+            rms = scores(eps, layers)
+            row = {"shift": shift, "agent": arm, "spec": eps[0]["spec"],
+                   "layers": list(layers), "layer_rms_per_seed_m": rms,
+                   "layer_rms": protocol.bootstrap_mean(rms), **describe(eps, layers)}
+            if shift != DEFAULT and layers == (3, 10):
+                ref = scores([e for e in base_eps if e["agent"] == arm], layers)
+                row["ratio_to_default_plant"] = protocol.paired(rms, ref)
+            rows.append(row)
+
+    def ci(b):
+        return (f"{b['mean'] * 1e6:.2f} [{b['lo'] * 1e6:.2f}, {b['hi'] * 1e6:.2f}]"
+                if np.isfinite(b["mean"]) else "-")
+
+    def what(r):
+        parts = []
+        if r["clamped_layers"]:
+            parts.append(f"theta outside the model on {r['clamped_layers']} layers")
+        if r["fallbacks"]:
+            parts.append("fell back: " + ", ".join(f"{k} x{v}" for k, v in
+                                                   sorted(r["fallbacks"].items())))
+        if r["warnings"]:
+            parts.append("warned: " + "; ".join(f"{k[:120]} (x{v})" for k, v in
+                                                r["warnings"].items()))
+        if r["stopped"]:
+            parts.append(f"{len(r['stopped'])} prints stopped by the plant")
+        return "; ".join(parts) or "-"
+
+    lines = ["| shift | method | layer-mean RMS (um) | x on the default plant | layers at a "
+             "bound | requests clipped | what it did |", "| --- | --- | --- | --- | --- | --- "
+             "| --- |"]
+    for r in rows:
+        rat = r.get("ratio_to_default_plant")
+        rtxt = (f"{rat['ratio']:.2f} [{rat['ratio_lo']:.2f}, {rat['ratio_hi']:.2f}]"
+                if rat else ("1" if r["shift"] == DEFAULT else "(other window)"))
+        lines.append(f"| {r['shift']} (layers {r['layers'][0]}-{r['layers'][1]}) | {r['agent']} "
+                     f"| {ci(r['layer_rms'])} | {rtxt} | {r['layers_at_bound']} of "
+                     f"{r['layers_scored']} | {r['bound_violations']} | {what(r)} |")
+    return rows, "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/controller_failures")
+    ap.add_argument("--json", default="docs/figures/controller_failures.json")
+    ap.add_argument("--seeds", default="0-9")
+    ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument("--shifts", default="", help="comma-separated labels (default: all)")
+    args = ap.parse_args()
+    a, _, b = args.seeds.partition("-")
+    seeds = list(range(int(a), int(b or a) + 1))
+    names = [s for s in SHIFTS if not args.shifts or s in args.shifts.split(",")]
+    if DEFAULT not in names:
+        names.insert(0, DEFAULT)
+    out = Path(args.out)
+    results = {}
+    for name in names:
+        print(f"\n== {name} ==", flush=True)
+        results[name] = run_shift(name, SHIFTS[name], seeds, args.processes, out)
+    rows, md = table(results, seeds)
+    doc = {"command": "python scripts/studies/controller_failures.py", "date": utc_now(),
+           "code_version": code_version(), "seeds": seeds,
+           "aggregation": "mean over seeds of the per-print layer-mean RMS depth error over "
+                          "the scored layers; 95 % percentile bootstrap over seeds",
+           "rows": rows}
+    path = Path(args.json)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(path) as tmp:
+        Path(tmp).write_text(dumps(doc))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(md)
+    print(md)
+    print(json.dumps({"rows": len(rows)}))
+
+
+if __name__ == "__main__":
+    main()
