@@ -41,6 +41,9 @@ from lpbf_env.sph.stability import StabilityError
 from lpbf_env.warmup import warm_kernels
 from lpbf_env.wrappers import ThetaNoise
 
+WRAPPER_KEYS = ("theta_noise",)
+"""Keys of a print's env overrides that :func:`make_env` takes for a wrapper, not the plant."""
+
 
 def make_env(geometry: str = "brick", **overrides: Any) -> gym.Env:
     """``gym.make`` of the env of ``geometry`` with ``max_episode_steps = n_layers``;
@@ -243,7 +246,7 @@ def _agent_for(spec: str, digest: str | None, env: gym.Env) -> Any:
 def run_print(spec: str, geometry: str, env_kwargs: Mapping[str, Any], seed: int,
               label: str | None = None, digest: str | None = None, progress: bool = False,
               stop_on: tuple[type[BaseException], ...] = (StabilityError,)
-              ) -> tuple[EpisodeRecord, Any, list[float], Any]:
+              ) -> tuple[EpisodeRecord, Any, list[float], Any, list[str]]:
     """One print of the agent of ``spec`` on ``geometry`` with the ``gym.make`` overrides
     ``env_kwargs`` and ``seed``.
 
@@ -265,6 +268,8 @@ def run_print(spec: str, geometry: str, env_kwargs: Mapping[str, Any], seed: int
         finally:
             env.close()
     issued = list(dict.fromkeys(f"{w.category.__name__}: {w.message}" for w in caught))
+    for w in caught:  # recorded, and still shown as they would have been
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return rec, agent, timed.times, env.unwrapped.cfg.process, issued
 
 
@@ -537,7 +542,9 @@ def _warm_up(tasks: Sequence[Mapping[str, Any]]) -> None:
     """Compile, in this process, the kernels the workers of ``tasks`` will run: the
     plants' (:func:`lpbf_env.warmup.warm_kernels`) and each agent's (the LPV-MPC's
     fast path is Numba too), the latter on a two-layer thermal brick at dx = 18 um."""
-    warm_kernels([t["env_kwargs"] for t in tasks])
+    # the keys make_env takes off before gym.make (a wrapper's) are not the plant's
+    warm_kernels([{k: v for k, v in t["env_kwargs"].items() if k not in WRAPPER_KEYS}
+                  for t in tasks])
     for spec in dict.fromkeys(t["spec"] for t in tasks):
         env = make_env("brick", dx=18e-6, n_layers=2)
         name, arg, _ = _parse_spec(spec)

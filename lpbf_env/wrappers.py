@@ -3,8 +3,9 @@
 :class:`ThetaNoise`
     sensor noise on the observed mean surface temperature: the observation is
     theta + e, e ~ N(0, sd^2) K, drawn afresh for every observation from a generator
-    seeded by ``reset(seed=...)``; the plant, its seed and ``info["theta"]`` (the true
-    value of the layer just printed) are untouched. A pyrometer or thermal camera
+    seeded by ``reset(seed=...)``; the plant and its seed are untouched. ``info["theta"]``
+    (the theta that preceded the step) is the noisy value the agent saw, as a machine
+    would log it; the true one is ``info["theta_true"]``. A pyrometer or thermal camera
     reads a surface's temperature to a few percent (emissivity uncertainty dominates),
     i.e. tens of kelvin at the plant's 300-1300 K.
 """
@@ -44,12 +45,25 @@ class ThetaNoise(gym.ObservationWrapper):
             raise ValueError(f"theta_noise={sd} K must lie in [0, {MAX_THETA_NOISE:g}]")
         self.sd = sd
         self._rng = np.random.default_rng(self._STREAM)
+        self._seen = float("nan")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), self._STREAM]))
-        return super().reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        obs = self.observation(obs)
+        info = {**info, "theta_true": info.get("theta"), "theta": float(obs[0])}
+        self._seen = float(obs[0])
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        # the layer's theta as the agent saw it before the step, the truth beside it
+        info = {**info, "theta_true": info.get("theta"), "theta": self._seen}
+        obs = self.observation(obs)
+        self._seen = float(obs[0])
+        return obs, reward, terminated, truncated, info
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
         space = self.observation_space

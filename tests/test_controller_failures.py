@@ -27,12 +27,15 @@ SHIPPED = "agents/data/lpv_thermal_dx7.npz"
 def test_theta_noise_is_seeded_and_leaves_the_plant_alone():
     def thetas(sd, seed):
         env = make_env("brick", fidelity="surrogate", theta_noise=sd)
-        obs, _ = env.reset(seed=seed)
+        obs, info = env.reset(seed=seed)
         out, true = [float(obs[0])], []
         for _ in range(4):
+            seen = float(obs[0])
             obs, _, _, _, info = env.step(np.full(40, 125.0))
+            # the info's theta is the noisy one the agent acted on, the truth beside it
+            assert info["theta"] == seen
             out.append(float(obs[0]))
-            true.append(info["theta"])
+            true.append(info.get("theta_true", info["theta"]))
         return np.array(out), np.array(true)
 
     clean, true0 = thetas(0.0, 3)
@@ -82,6 +85,16 @@ def test_injected_failure_of_every_solver_falls_back_to_nominal_then_last_plan()
     assert agent.last["fallback"] == "last_plan"
 
 
+def test_noisy_evaluation_runs_on_two_processes(tmp_path):
+    # the workers' warm-up builds the plants from the overrides: a wrapper's key is not
+    # the plant's
+    res = evaluate_agents({"nominal": "nominal"}, geometries=("brick",), seeds=(0, 1),
+                          fidelities={"noisy": {"fidelity": "surrogate", "theta_noise": 5.0}},
+                          layers=(1, 2), processes=2, progress=False, n_layers=2,
+                          out=tmp_path)
+    assert len(res["episodes"]) == 2
+
+
 def test_fail_option_is_checked():
     assert FAILURES == ("primary", "all")
     with pytest.raises(ValueError, match="fail"):
@@ -117,14 +130,13 @@ def _study():
 def test_study_describes_what_each_method_did():
     mod = _study()
     ep = {"seed": 0, "layer_mean_power_W": [150.0, 149.5, 120.0, 100.2, 130.0],
-          "model": {"clamped_layers": [0, 3, 4]}, "mpc": {"fallbacks": [None, "nominal",
-                                                                         "last_plan", None,
-                                                                         "last_plan"]},
+          "model": {"clamped_layers": [0, 3, 4], "mismatches": [["dx", 7e-6, 1e-5]]},
+          "mpc": {"fallbacks": ["nominal", "nominal", "last_plan", None, "last_plan"]},
           "warnings": ["UserWarning: x"], "n_clipped": 2, "n_forced_off": 1,
           "n_layers_done": 5, "stability_error": None}
     d = mod.describe([ep], (2, 5))
     assert d["layers_at_bound"] == 2 and d["layers_scored"] == 4  # 149.5 and 100.2 W
     assert d["clamped_layers"] == 2  # layers 4 and 5 (indices 3, 4) of the window
-    assert d["fallbacks"] == {"nominal": 1, "last_plan": 2}
+    assert d["fallbacks"] == {"nominal": 1, "last_plan": 2}  # layer 1's is outside
     assert d["bound_violations"] == 3 and d["warnings"] == {"UserWarning: x": 1}
-    assert d["stopped"] == []
+    assert d["stopped"] == [] and d["mismatches"] == ["dx"]

@@ -5,12 +5,12 @@
 
 Open loop 125 W, ``nominal``, the default LPV-MPC and the shipped RL policy print the
 brick on the same seeds (paired) on the default plant (thermal, dx = 7 um) and under
-each shift of :data:`SHIFTS`:
+each shift of :data:`SHIFTS` (open loop only where the plant or the part changes):
 
 * the overhang (a part the model was identified for; the policy trained on both);
 * absorptivity +-10 % and layer thickness +-20 % against the identified 0.27 and 25 um;
 * Gaussian sensor noise of 50 K on the observed theta (:class:`lpbf_env.wrappers.ThetaNoise`);
-* 25 layers, scored over layers 16-25: theta beyond the 15-layer identification prints,
+* 20 layers, scored over layers 16-20: theta beyond the 15-layer identification prints,
   and past the policy's 10 training layers;
 * another plant than the one the agents were built on: the thermal plant at dx = 10 um
   on the rainfall DEM's powder (the models and policy come from dx = 7 um, seeded
@@ -22,8 +22,10 @@ Per method and shift: the layer-mean RMS depth error over the scored layers (mea
 seeds of the per-print RMS, 95 % bootstrap interval), its paired ratio to the same
 method on the default plant (same seeds and window), the layers whose mean power sits
 within 1 W of a bound, requests outside the bounds (clipped by the env), the layers on
-which the model agents' theta lay outside their model (clamped to its edge), the MPC's
-fallbacks by kind, the warnings issued and the prints the plant stopped. Every print
+which the model agents' theta lay outside their model (clamped to its edge), the
+fields in which their model does not match the plant (recorded, not warned), the MPC's
+fallbacks by kind on the scored layers, and over the whole print the requests clipped,
+the warnings issued and the prints the plant stopped. Every print
 goes through the one evaluator (:func:`agents.evaluate.evaluate_agents`; finished
 prints are cached in ``--out/episodes`` and a rerun resumes).
 """
@@ -43,6 +45,9 @@ from lpbf_env.io import atomic_write, code_version, dumps, utc_now
 
 ARMS = {"open loop 125 W": "open-loop:125", "nominal": "nominal", "LPV-MPC": "mpc",
         "RL (shipped)": "rl"}
+CONTROLLERS = {k: v for k, v in ARMS.items() if k != "open loop 125 W"}
+"""The arms that read theta (on a shifted process, open loop is the plant's own change,
+which the ratio to the default plant already removes from each controller's row)."""
 BASE = {"fidelity": "thermal", "dx": 7e-6}
 SHIPPED = "agents/data/lpv_thermal_dx7.npz"
 """The shipped model of the default plant."""
@@ -51,12 +56,13 @@ DEFAULT = "default plant"
 SHIFTS: dict[str, dict] = {
     DEFAULT: {},
     "overhang": {"geometry": "overhang"},
-    "absorptivity -10 % (0.243)": {"env": {"absorptivity": 0.243}},
-    "absorptivity +10 % (0.297)": {"env": {"absorptivity": 0.297}},
-    "layer thickness -20 % (20 um)": {"env": {"layer_thickness": 20e-6}},
-    "layer thickness +20 % (30 um)": {"env": {"layer_thickness": 30e-6}},
-    "theta noise 50 K": {"env": {"theta_noise": 50.0}},
-    "25 layers, scored 16-25": {"env": {"n_layers": 25}, "layers": (16, 25)},
+    "absorptivity -10 % (0.243)": {"env": {"absorptivity": 0.243}, "arms": CONTROLLERS},
+    "absorptivity +10 % (0.297)": {"env": {"absorptivity": 0.297}, "arms": CONTROLLERS},
+    "layer thickness -20 % (20 um)": {"env": {"layer_thickness": 20e-6}, "arms": CONTROLLERS},
+    "layer thickness +20 % (30 um)": {"env": {"layer_thickness": 30e-6}, "arms": CONTROLLERS},
+    # open loop does not read theta: its prints would be the default plant's
+    "theta noise 50 K": {"env": {"theta_noise": 50.0}, "arms": CONTROLLERS},
+    "20 layers, scored 16-20": {"env": {"n_layers": 20}, "layers": (16, 20)},
     "another plant: dx = 10 um, rainfall powder": {
         "env": {"dx": 10e-6, "powder": "rainfall"},
         # no model is shipped for this plant: the agents run the dx = 7 um one, named
@@ -89,21 +95,23 @@ def describe(eps: list[dict], layers: tuple[int, int], pmin: float = 100.0,
     clamped = 0
     fallbacks: Counter = Counter()
     warned: Counter = Counter()
+    mismatched: set = set()
     for e in eps:
         pw = np.asarray(e["layer_mean_power_W"], dtype=float)[lo - 1:hi]
         at_bound += int(np.sum((pw <= pmin + BOUND_MARGIN) | (pw >= pmax - BOUND_MARGIN)))
         total += pw.size
         model = e.get("model") or {}
         clamped += sum(1 for i in model.get("clamped_layers", []) if lo - 1 <= i < hi)
-        for f in (e.get("mpc") or {}).get("fallbacks", []):
-            if f is not None:
+        mismatched.update(str(m[0]) for m in model.get("mismatches", []))
+        for i, f in enumerate((e.get("mpc") or {}).get("fallbacks", [])):
+            if f is not None and lo - 1 <= i < hi:
                 fallbacks[f] += 1
         for w in e.get("warnings", []):
             warned[w] += 1
     return {"layers_at_bound": at_bound, "layers_scored": total,
             "clamped_layers": clamped, "fallbacks": dict(fallbacks),
             "bound_violations": int(sum(e["n_clipped"] + e["n_forced_off"] for e in eps)),
-            "warnings": dict(warned),
+            "warnings": dict(warned), "mismatches": sorted(mismatched),
             "stopped": [{"seed": e["seed"], "layers_done": e["n_layers_done"],
                          "message": e["stability_error"]} for e in eps
                         if e.get("stability_error")]}
@@ -139,6 +147,8 @@ def table(results: dict, seeds: list[int]) -> tuple[list[dict], str]:
 
     def what(r):
         parts = []
+        if r["mismatches"]:
+            parts.append("model mismatch recorded: " + ", ".join(r["mismatches"]))
         if r["clamped_layers"]:
             parts.append(f"theta outside the model on {r['clamped_layers']} layers")
         if r["fallbacks"]:
