@@ -35,6 +35,15 @@ def test_conduction_far_past_the_limit_is_stopped_and_named():
     assert "ratio 10" in cell.message or "ratio 9." in cell.message
 
 
+def test_a_step_past_the_edge_that_stays_bounded_breaks_the_maximum_principle():
+    # at 2x the limit (dx = 5 um) the highest mode grows without tripping the guard by
+    # 15 ms; the temperatures leave the boundaries' range, which the map reports
+    cell = sl.conduction_cell(5e-6, 2.0)
+    print(cell.status, cell.message)
+    assert cell.status == sl.INACCURATE and "maximum principle" in cell.message
+    assert cell.extra["t_max"] > 3000.0 + sl.OVERSHOOT
+
+
 def test_a_call_shorter_than_the_check_interval_is_checked_on_return():
     # 3 steps at 10x the limit, checks every 16 steps: only the check of the state a call
     # returns can see the divergence (before it, the call returned OK with T far out)
@@ -72,28 +81,65 @@ def test_flow_column_too_coarse_for_the_grain_is_named():
 
 
 # ------------------------------------------------------------------ DEM contact
-def test_contact_at_the_plants_step_is_stable_and_the_verlet_limit_diverges():
+def test_contact_at_the_plants_step_is_stable_and_past_the_limit_the_guard_stops_it():
     ratio = sl.plant_ratio("contact", 7e-6)
-    assert ratio == pytest.approx(0.1008, abs=1e-3)  # t_c / 20 over 2 / omega_max
-    col = sl.column("contact", 7e-6, [ratio, 1.5])
+    assert ratio == pytest.approx(0.1226, abs=1e-3)  # t_c / 20 over the damped Verlet limit
+    col = sl.column("contact", 7e-6, [1.5])  # the column adds the plant's own ratio
     for c in col:
-        print(f"contact, ratio {c.ratio:.3f}: {c.status}, error {c.error:.3g}; {c.message}")
+        print(f"contact, ratio {c.ratio:.4f}: {c.status}, error {c.error:.3g}; {c.message}")
+    assert [c.ratio for c in col] == [round(ratio, 4), 1.5]
     assert col[0].status == sl.STABLE and col[0].error < sl.CONTACT_BOUND
-    assert col[1].status == sl.DIVERGED and "Verlet limit" in col[1].message
+    assert col[1].status == sl.DIVERGED and "kinetic energy exceeded" in col[1].message
+    assert col[0].extra["reference_error"] < 0.1 * sl.CONTACT_BOUND
 
 
-def test_contact_where_the_rim_has_no_particle_on_its_axis_is_named():
-    cell = sl.contact_cell(14e-6, 0.1)
-    assert cell.status == sl.FAILED and "none on its axis" in cell.message
+def test_a_grain_whose_rim_has_no_particle_on_its_axis_lands_astride():
+    # dx = 14 um: four rim particles at +-45 degrees; the two lowest land astride the
+    # surface particle, and the grain still rebounds with about the set restitution
+    r = dem.normal_impact(PowderConfig(), RHO, 0.5, surface_radius=7e-6)
+    print(f"dx = 14 um: restitution {r['restitution']:.4f}")
+    assert r["restitution"] == pytest.approx(0.5, abs=0.03)
 
 
-def test_verlet_limit_is_half_the_contact_time():
+def test_an_impact_past_the_limit_is_stopped_by_the_energy_guard():
+    tc = sl.contact_limit(7e-6)[1]
+    with pytest.raises(StabilityError, match="kinetic energy exceeded"):
+        dem.normal_impact(PowderConfig(), RHO, 0.5, surface_radius=3.5e-6, dt=0.6 * tc)
+
+
+def test_verlet_limit_is_half_the_contact_time_less_the_damping():
     m, reff, estar, v = 1e-9, 2e-6, 1e9, 0.5
     ratio = dem.hertz_contact_time(m, reff, estar, v) / dem.verlet_dt_limit(m, reff, estar, v)
     assert ratio == pytest.approx(2.016, abs=2e-3)
     # independent of the scales (both are (m^2 / (R E^2 v))^(1/5) times a number)
     assert (dem.hertz_contact_time(8 * m, reff / 3, 5 * estar, 2 * v)
             / dem.verlet_dt_limit(8 * m, reff / 3, 5 * estar, 2 * v)) == pytest.approx(ratio)
+    # the damping of e = 0.5 (zeta = 0.197) lowers it to 2 (sqrt(1 + zeta^2) - zeta)
+    alpha = dem.restitution_damping(0.5)
+    damped = dem.verlet_dt_limit(m, reff, estar, v, alpha) / dem.verlet_dt_limit(m, reff, estar, v)
+    assert damped == pytest.approx(0.823, abs=2e-3)
+
+
+def test_the_damped_limit_is_where_one_linear_step_leaves_the_unit_circle():
+    # the scheme on x'' = -w^2 x - 2 zeta w x' with the damping at the half-step velocity:
+    # its step's spectral radius crosses 1 at w dt = 2 (sqrt(1 + zeta^2) - zeta)
+    zeta = dem.restitution_damping(0.5) / (2.0 * np.sqrt(1.5))
+
+    def step(state, h):  # the scheme of dem._run_chunk, in units of 1 / w; h = w dt
+        x, v, f = state
+        v_half = v + 0.5 * h * f
+        x = x + h * v_half
+        f = -x - 2.0 * zeta * v_half  # the damping reads the half-step velocity
+        return np.array([x, v_half + 0.5 * h * f, f])
+
+    def radius(h):
+        m = np.column_stack([step(e, h) for e in np.eye(3)])
+        return max(abs(np.linalg.eigvals(m)))
+
+    edge = 2.0 * (np.sqrt(1.0 + zeta ** 2) - zeta)
+    print(f"zeta {zeta:.3f}: radius {radius(0.98 * edge):.4f} at 0.98 edge, "
+          f"{radius(1.02 * edge):.4f} at 1.02")
+    assert radius(0.98 * edge) <= 1.0 + 1e-12 < radius(1.02 * edge)
 
 
 def _flat(length, dx=7e-6):
@@ -121,6 +167,18 @@ def test_the_bed_energy_guard_sees_a_contact_that_gives_energy(monkeypatch):
     monkeypatch.setattr(dem, "restitution_damping", lambda e: -3.0 * alpha)
     with pytest.raises(StabilityError, match="kinetic energy"):
         dem.settle_layer(*args)
+
+
+def test_a_bed_that_pours_its_energy_out_through_deleting_walls_is_stopped(monkeypatch):
+    # with walls that delete, the grains leaving carry their kinetic energy out: the
+    # guard counts it, and an emptied bed is not a settled one
+    sx, sz, sr = _flat(0.3e-3)
+    args = (np.random.default_rng(0), sx, sz, sr, 40e-6, 0.3e-3, PowderConfig(), RHO, 7e-6)
+    alpha = dem.restitution_damping(PowderConfig().restitution)
+    monkeypatch.setattr(dem, "restitution_damping", lambda e: -0.3 * alpha)
+    with pytest.raises((StabilityError, dem.SettlingError)) as info:
+        dem.settle_layer(*args, closed_box=False)
+    print(info.value)
 
 
 def test_forced_dt_is_validated():

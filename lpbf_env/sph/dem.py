@@ -146,17 +146,26 @@ def hertz_contact_time(m_eff: float, r_eff: float, e_eff: float, v: float) -> fl
     return 2.87 * (m_eff ** 2 / (r_eff * e_eff ** 2 * v)) ** 0.2
 
 
-def verlet_dt_limit(m_eff: float, r_eff: float, e_eff: float, v: float) -> float:
+def verlet_dt_limit(m_eff: float, r_eff: float, e_eff: float, v: float,
+                    alpha: float = 0.0) -> float:
     """Computed stability limit (s) of the velocity-Verlet step on a Hertz impact at ``v``
-    (m/s): 2 / omega_max, omega_max^2 = (dF/d delta) / m* at the largest overlap of the
-    undamped impact, delta_max = (5 m* v^2 / (4 k))^(2/5), F = k delta^(3/2),
-    k = 4/3 E* sqrt(R*). Verlet is stable on a harmonic oscillator for omega dt < 2
-    (Hairer, Lubich and Wanner 2003, Acta Numerica 12:399); the contact is that oscillator
-    linearised where it is stiffest. The plant's step t_c / 20 is 0.10 of it (t_c = 2.02 x
-    the limit, whatever m*, R*, E* and v)."""
+    (m/s), with the Tsuji damping ``alpha`` (-, :func:`restitution_damping`).
+
+    The contact linearised where it is stiffest: omega_max^2 = (dF/d delta) / m* at the
+    largest overlap of the undamped impact, delta_max = (5 m* v^2 / (4 k))^(2/5),
+    F = k delta^(3/2), k = 4/3 E* sqrt(R*), dF/d delta = 1.5 k sqrt(delta). Undamped,
+    Verlet is stable for omega dt < 2 (Hairer, Lubich and Wanner 2003, Acta Numerica
+    12:399). The damping force alpha sqrt(m* k) delta^(1/4) v_n is a damping ratio
+    zeta = alpha / (2 sqrt(1.5)) on that oscillator, and with the damping taken at the
+    half-step velocity (as :func:`_run_chunk` does) the eigenvalues of one step stay in
+    the unit circle for omega dt < 2 (sqrt(1 + zeta^2) - zeta): 0.823 of the undamped
+    bound at the plant's e = 0.5. The plant's step t_c / 20 is 0.122 of it (t_c is
+    2.02 x the undamped bound, whatever m*, R*, E* and v)."""
     k = 4.0 / 3.0 * e_eff * math.sqrt(r_eff)
     delta = (5.0 * m_eff * v * v / (4.0 * k)) ** 0.4
-    return 2.0 / math.sqrt(1.5 * k * math.sqrt(delta) / m_eff)
+    zeta = alpha / (2.0 * math.sqrt(1.5))
+    return (2.0 * (math.sqrt(1.0 + zeta * zeta) - zeta)
+            / math.sqrt(1.5 * k * math.sqrt(delta) / m_eff))
 
 
 @dataclass
@@ -413,11 +422,12 @@ def _sorted_rims(rim_ptr, rim_bx, rim_bz):
 def _run_chunk(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_rim, sx,
                sz, sr, estar, alpha, g, dt, step, step_end, guard_steps, ke_tol, ke_max, walls,
                x_lo, x_hi, hist, fx, fz, tq, order, wx, wz, rim_r, contacts, max_ov, ke,
-               deleted):
+               deleted, ke_lost):
     """Velocity-Verlet steps ``step`` .. ``step_end`` of :func:`_run` (forces ``fx, fz,
     tq`` of the current state given, and left for the next chunk). Returns (status:
-    OK to go on, SETTLED, or DIVERGED on a non-finite kinetic energy or one above
-    ``ke_max`` (J, all grains); step, contacts, ke, max overlap, deleted)."""
+    OK to go on, SETTLED, or DIVERGED on a non-finite kinetic energy or one that, with
+    the kinetic energy ``ke_lost`` (J) the deleted grains carried out, exceeds
+    ``ke_max`` (J, all grains); step, contacts, ke, max overlap, deleted, ke_lost)."""
     n = x.shape[0]
     while step < step_end:
         for i in range(n):
@@ -431,6 +441,7 @@ def _run_chunk(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_
                 if not walls and (x[i] < x_lo or x[i] > x_hi):
                     alive[i] = False
                     deleted += 1
+                    ke_lost += 0.5 * m[i] * (vx[i] * vx[i] + vz[i] * vz[i])
         contacts, max_ov, e_el = _forces(x, z, vx, vz, th, om, r, m, alive, rim_ptr, rim_bx,
                                          rim_bz, a_rim, sx, sz, sr, estar, alpha, g, walls,
                                          x_lo, x_hi, fx, fz, tq, order, wx, wz, rim_r)
@@ -454,12 +465,12 @@ def _run_chunk(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_
                 if alive[i]:
                     ke += 0.5 * m[i] * (vx[i] * vx[i] + vz[i] * vz[i])
                     na += 1
-            if not np.isfinite(ke) or ke > ke_max:
-                return DIVERGED, step, contacts, ke / max(na, 1), max_ov, deleted
+            if not np.isfinite(ke) or ke + ke_lost > ke_max:
+                return DIVERGED, step, contacts, ke / max(na, 1), max_ov, deleted, ke_lost
             ke = ke / max(na, 1)
             if step >= guard_steps and ke < ke_tol:
-                return SETTLED, step, contacts, ke, max_ov, deleted
-    return OK, step, contacts, ke, max_ov, deleted
+                return SETTLED, step, contacts, ke, max_ov, deleted, ke_lost
+    return OK, step, contacts, ke, max_ov, deleted, ke_lost
 
 
 def _run(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_rim, sx, sz, sr,
@@ -470,7 +481,9 @@ def _run(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_
     ``ke_max`` (J): the divergence guard, the largest translational kinetic energy of all
     grains together that the run may reach (the contacts only dissipate and the walls
     store no energy, so the kinetic energy cannot exceed the potential energy the grains
-    started with); above it, or on a non-finite value, the run stops with DIVERGED.
+    started with; the kinetic energy a deleted grain carries out counts); above it, or on a
+    non-finite value, the run stops with DIVERGED. Checked every ``CHECK_EVERY`` steps and
+    on the last step.
 
     ``hist`` (k, 6), if k > 0, records per step for grain 0: t, z, vz, x, vx,
     elastic energy (J). Returns (status, steps, contacts, ke per grain J,
@@ -494,14 +507,21 @@ def _run(x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_
     ke = 0.0
     step = 0
     per_call = max(CHECK_EVERY, int(CHUNK_WORK / max(1, n)) // CHECK_EVERY * CHECK_EVERY)
+    ke_lost = 0.0
     while step < max_steps:
-        status, step, contacts, ke, max_ov, deleted = _run_chunk(
+        status, step, contacts, ke, max_ov, deleted, ke_lost = _run_chunk(
             x, z, vx, vz, th, om, r, m, inertia, alive, rim_ptr, rim_bx, rim_bz, a_rim, sx, sz,
             sr, estar, alpha, g, dt, step, min(max_steps, step + per_call), guard_steps, ke_tol,
-            ke_max, walls, x_lo, x_hi, hist, fx, fz, tq, order, wx, wz, rim_r, contacts, max_ov, ke,
-            deleted)
+            ke_max, walls, x_lo, x_hi, hist, fx, fz, tq, order, wx, wz, rim_r, contacts, max_ov,
+            ke, deleted, ke_lost)
         if status != OK:
             return status, step, contacts, ke, max_ov, deleted
+    # the last step, whatever CHECK_EVERY: a short run must not end unchecked
+    live = alive.astype(bool)
+    ke_all = float(np.sum(0.5 * m[live] * (vx[live] ** 2 + vz[live] ** 2)))
+    ke = ke_all / max(int(live.sum()), 1)
+    if not np.isfinite(ke_all) or ke_all + ke_lost > ke_max:
+        return DIVERGED, step, contacts, ke, max_ov, deleted
     return NOT_SETTLED, step, contacts, ke, max_ov, deleted
 
 
@@ -701,6 +721,10 @@ def settle_layer(rng: np.random.Generator, surface_x: np.ndarray, surface_z: np.
             f"{cfg.settle_time} s ({steps} steps of dt = {dt:.3e} s): kinetic energy per "
             f"grain {ke:.3e} J, threshold {ke_tol:.3e} J")
     keep = alive & (z <= recoat_level)
+    if n > 0 and not alive.any():
+        raise SettlingError(
+            f"layer {layer}: every one of the {n} grains rained left through the side walls "
+            f"(side_walls='delete'); no powder stayed on the part")
     stats = {"rained": n, "deleted_at_walls": int(deleted),
              "removed_by_recoater": int(np.sum(alive & ~keep)), "grains": int(keep.sum()),
              "steps": int(steps), "settle_time_s": steps * dt, "dt_s": dt,
@@ -738,10 +762,16 @@ def normal_impact(cfg: PowderConfig, density: float, v_impact: float,
                   surface_radius: float = 3.5e-6, gravity: float = 0.0,
                   dt: float | None = None) -> dict:
     """One grain of ``cfg.grain_diameter`` hitting a fixed surface particle head-on at
-    ``v_impact`` (m/s) with its bottom rim particle (radius ``surface_radius``), with
-    the plant's contact law and time step (or the forced step ``dt``, s, run for the
-    same four contact times); the analytic check (m* = grain mass,
-    R* = surface_radius / 2).
+    ``v_impact`` (m/s) with its bottom rim particle (radius ``surface_radius``; where the
+    rim has no particle on its axis, with the two astride it), with the plant's contact
+    law and time step (or the forced step ``dt``, s, run for the same four contact
+    times); the analytic check (m* = grain mass, R* = surface_radius / 2, for the
+    head-on case).
+
+    Raises :class:`lpbf_env.sph.stability.StabilityError` if the grain's kinetic energy
+    ever exceeds the impact's (the guard of :func:`settle_layer`, checked at the end of
+    the run here), ``RuntimeError`` if it has not left the surface after four contact
+    times.
 
     Returns the measured restitution (rebound speed over impact speed), the
     contact time (s, the overlap's zero crossings interpolated between steps)
@@ -761,27 +791,40 @@ def normal_impact(cfg: PowderConfig, density: float, v_impact: float,
     else:
         n_steps = max(4, math.ceil(4.0 * tc / dt))
     rim = rim_particles(r, 2.0 * a)
-    bottom = float(-rim[:, 1].max())  # the rim's lowest particle lies at -bottom on the axis
+    # the height of the grain's centre at which its lowest rim particles just touch the
+    # surface particle at the origin (one on the axis, or two astride it)
+    reach = a + surface_radius
+    near = np.abs(rim[:, 0]) < reach
+    z0 = float(np.max(-rim[near, 1] + np.sqrt(reach ** 2 - rim[near, 0] ** 2)))
     x = np.zeros(1)
-    z = np.array([bottom + a + surface_radius])  # the bottom rim particle just touches
+    z = np.array([z0])
     vx = np.zeros(1)
     vz = np.array([-v_impact])
     hist = np.zeros((n_steps, 6))
     ptr = np.array([0, rim.shape[0]], dtype=np.int64)
-    _run(x, z, vx, vz, np.zeros(1), np.zeros(1), np.array([r]), np.array([m]),
-         np.array([0.4 * m * r * r]), np.ones(1, dtype=np.bool_), ptr,
-         np.ascontiguousarray(rim[:, 0]), np.ascontiguousarray(rim[:, 1]), a, np.zeros(1),
-         np.zeros(1), np.array([surface_radius]), estar, restitution_damping(cfg.restitution),
-         gravity, dt, n_steps, n_steps + 1, 0.0, False, -1.0, 1.0, hist)
-    z0 = bottom + a + surface_radius
+    e0 = 0.5 * m * v_impact ** 2
+    # the guard: a contact cannot give the grain more than it came with (1 % over it:
+    # Verlet's own energy error after an elastic bounce is 0.03 % at the plant's step)
+    status = _run(x, z, vx, vz, np.zeros(1), np.zeros(1), np.array([r]), np.array([m]),
+                  np.array([0.4 * m * r * r]), np.ones(1, dtype=np.bool_), ptr,
+                  np.ascontiguousarray(rim[:, 0]), np.ascontiguousarray(rim[:, 1]), a,
+                  np.zeros(1), np.zeros(1), np.array([surface_radius]), estar,
+                  restitution_damping(cfg.restitution), gravity, dt, n_steps, n_steps + 1, 0.0,
+                  False, -1.0, 1.0, hist, 1.01 * e0)[0]
+    if status == DIVERGED:
+        from .stability import StabilityError
+
+        raise StabilityError(
+            f"contact diverged: the grain's kinetic energy exceeded the {e0:.4e} J it came "
+            f"with; time step dt = {dt:.4e} s against the Hertz contact time t_c = "
+            f"{tc:.4e} s (dt / t_c = {dt / tc:.3g})")
     t = np.concatenate([[0.0], hist[:, 0]])
-    ov = z0 - np.concatenate([[z0], hist[:, 1]])  # overlap of the bottom rim particle
+    ov = z0 - np.concatenate([[z0], hist[:, 1]])  # how far the centre came down from touching
     out = np.flatnonzero((ov[1:] <= 0.0) & (ov[:-1] > 0.0))
     if out.size == 0:
         raise RuntimeError("the grain did not leave the surface within four contact times")
     k = out[0]
     t_end = t[k] + (t[k + 1] - t[k]) * ov[k] / (ov[k] - ov[k + 1])
-    e0 = 0.5 * m * v_impact ** 2
     energy = 0.5 * m * (hist[:, 2] ** 2 + hist[:, 4] ** 2) + hist[:, 5]
     v_out = hist[-1, 2]
     return {"restitution": v_out / v_impact, "contact_time": t_end,

@@ -10,7 +10,8 @@ Three families of runs on the sweep runner (one result file per task, resumable)
   surface-tension model
   (CSF and the plant's pair force) at the plant's Ohnesorge number (0.013) and above;
 * ``grain``: the molten 40 um grain meeting the part
-  (:func:`lpbf_env.sph.verification.fluid.molten_grain`, 100 us), under each model; at
+  (:func:`lpbf_env.sph.verification.fluid.molten_grain`, 100 us, its peak speed and
+  density deviation sampled every 0.25 us), under each model; at
   grain sizes of 2.9-11.4 dx (the plant accepts 3.5 dx and up); and at sound speeds of
   15-150 m/s (the plant's 100 m/s; c0 must stay above 10x the peak speed); with the
   plant's density tolerance (20 %). ``spread`` is four mass-weighted standard
@@ -39,8 +40,8 @@ from lpbf_env.sph.stability import SOUND_SPEED_MARGIN, StabilityError
 PLANT_OHNESORGE = 0.013
 """The plant's Ohnesorge number mu / sqrt(rho sigma R) for a 40 um grain of liquid 304L (-)."""
 
-GRAIN_DX = (14e-6, 11.43e-6, 10e-6, 7e-6, 5e-6, 3.5e-6)
-"""m: a 40 um grain 2.86, 3.5, 4, 5.7, 8 and 11.4 dx across."""
+GRAIN_DX = (14e-6, 11.4e-6, 10e-6, 7e-6, 5e-6, 3.5e-6)
+"""m: a 40 um grain 2.86, 3.51, 4, 5.7, 8 and 11.4 dx across (the plant accepts 3.5 and up)."""
 
 SOUND_SPEEDS = (15.0, 20.0, 30.0, 50.0, 100.0, 150.0)
 """m/s."""
@@ -58,7 +59,9 @@ def drop_task(task: dict) -> dict:
                          jitter=task["jitter"],
                          seed=0, surface_model=task["model"], periods=3.0)
     amp = np.asarray(r["amplitudes"], dtype=float)
-    grows = amp.size >= 3 and bool(amp[-1] > 1.1 * amp[0])
+    # growth: a negative measured decay rate, or the last half-cycle peak above the first
+    grows = bool((np.isfinite(r["damping"]) and r["damping"] < 0.0)
+                 or (amp.size >= 3 and amp[-1] > amp[0]))
     if r["diverged"]:
         verdict = "diverged"
     elif grows:
@@ -92,7 +95,7 @@ def grain_task(task: dict) -> dict:
     fl = st.fluid
     rho0 = float(st.params.density)
     peak, dev, message, t_div = 0.0, 0.0, "", math.nan
-    samples = 25
+    samples = 400  # every 0.25 us: the peaks last a few microseconds
     for _ in range(samples):
         try:
             run(st, GRAIN_TIME / samples, rho_tol=FluidConfig().density_tolerance)
