@@ -224,9 +224,9 @@ class _TimedAgent:
 
 
 _AGENT_CACHE: dict[tuple[str, str], Any] = {}
-"""Agents that do not depend on the env (RL, open loop) built in this process, by
-(spec, :func:`agent_digest`): a policy file that changed on disk gives a new digest,
-hence a new agent, not the one built before. An MPC is built for each print's env."""
+"""Agents that do not depend on the env (open loop) built in this process, by
+(spec, :func:`agent_digest`). Model agents and policies are built for each print's env
+(a policy file that changed on disk is read again)."""
 
 
 def _agent_for(spec: str, digest: str | None, env: gym.Env) -> Any:

@@ -180,11 +180,16 @@ def main() -> None:
     ap.add_argument("--json", default="docs/figures/controller_failures.json")
     ap.add_argument("--seeds", default="0-9")
     ap.add_argument("--processes", type=int, default=2)
-    ap.add_argument("--shifts", default="", help="comma-separated labels (default: all)")
+    ap.add_argument("--shifts", default="",
+                    help="labels of SHIFTS separated by ';' (labels hold commas; default: all)")
     args = ap.parse_args()
     a, _, b = args.seeds.partition("-")
     seeds = list(range(int(a), int(b or a) + 1))
-    names = [s for s in SHIFTS if not args.shifts or s in args.shifts.split(",")]
+    wanted = [w.strip() for w in args.shifts.split(";") if w.strip()]
+    unknown = [w for w in wanted if w not in SHIFTS]
+    if unknown:
+        ap.error(f"--shifts: unknown {unknown}; choose from {list(SHIFTS)}")
+    names = [s for s in SHIFTS if not wanted or s in wanted]
     if DEFAULT not in names:
         names.insert(0, DEFAULT)
     out = Path(args.out)

@@ -24,6 +24,9 @@ from lpbf_env.io import atomic_write, code_version, dumps, utc_now
 ARMS = {"open loop 125 W": "open-loop:125", "nominal": "nominal", "LPV-MPC": "mpc",
         "LPV-MPC (DAQP)": "mpc-daqp", "LPV-MPC (CVXPY)": "mpc-cvxpy", "RL (shipped)": "rl"}
 PLANT = {"default plant": {"fidelity": "thermal", "dx": 7e-6}}
+LABEL_OFFSET = {"nominal": (-12, 9), "LPV-MPC": (4, -15), "RL (shipped)": (-30, -16),
+                "LPV-MPC (DAQP)": (4, 9)}
+"""Points of the labels that would overlap (offset points)."""
 
 
 def draw(rows: list[dict], path: Path) -> None:
@@ -39,9 +42,10 @@ def draw(rows: list[dict], path: Path) -> None:
         y, lo, hi = b["mean"] * 1e6, b["lo"] * 1e6, b["hi"] * 1e6
         ax.errorbar([med], [y], yerr=[[y - lo], [hi - y]], xerr=[[0.0], [p95 - med]],
                     fmt="o", capsize=3)
-        ax.annotate(r["agent"], (med, y), textcoords="offset points", xytext=(6, 4),
-                    fontsize=8)
+        ax.annotate(r["agent"], (med, y), textcoords="offset points",
+                    xytext=LABEL_OFFSET.get(r["agent"], (6, 6)), fontsize=8)
     ax.set_xscale("log")
+    ax.set_ylim(bottom=1.0)
     ax.set_xlabel("compute per action: act() wall time, median (bar to p95) (s)")
     ax.set_ylabel("layer-mean RMS depth error, layers 3-10 (um)")
     ax.set_title("controllers on the thermal plant, dx = 7 um, brick, 10 paired seeds",
@@ -55,7 +59,13 @@ def main() -> None:
     ap.add_argument("--json", default="docs/figures/controllers_chart.json")
     ap.add_argument("--seeds", default="0-9")
     ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument("--redraw", action="store_true", help="run nothing: draw from --json")
     args = ap.parse_args()
+    if args.redraw:
+        import json
+
+        draw(json.loads(Path(args.json).read_text())["rows"], Path(args.json).with_suffix(".png"))
+        return
     a, _, b = args.seeds.partition("-")
     seeds = list(range(int(a), int(b or a) + 1))
     res = evaluate_agents(ARMS, geometries=["brick"], seeds=seeds, fidelities=PLANT,

@@ -313,7 +313,9 @@ def contact_cell(dx: float, ratio: float, reference: dict | None = None) -> Cell
         return Cell("contact", dx, ratio, run["dt"], run["limit"], "verlet", DIVERGED, math.inf,
                     CONTACT_BOUND, run["steps"], run["diverged"], extra)
     e = run["restitution"]
-    if run["message"] or not 0.0 <= e:
+    if not run["message"] and not math.isfinite(e):
+        _classify(e, CONTACT_BOUND)  # a finished run with no finite answer: unseen divergence
+    if run["message"] or e < 0.0:
         return Cell("contact", dx, ratio, run["dt"], run["limit"], "verlet", INACCURATE,
                     math.inf, CONTACT_BOUND, run["steps"],
                     "the grain did not come back: it passed into the surface particle "
