@@ -604,6 +604,14 @@ class FlowState:
                                              self.fp[FP_MFA], self.fp[FP_MFH], self.fp[FP_MFB])
         return out
 
+    def prime(self) -> None:
+        """Set ``a_max`` (m/s^2) from the accelerations of the current state: the force
+        limit needs them before the first step (:func:`run` does this at step 0)."""
+        f = self.fields()
+        fl = self.fluid
+        self.a_max = float(np.sqrt(np.max(f["au"][fl] ** 2 + f["aw"][fl] ** 2))) if fl.any() \
+            else 0.0
+
     def limits(self) -> dict[str, float]:
         """Flow time-step limits (s) of the current state (:func:`.stability.flow_dt_limits`)."""
         fp = self.fp
@@ -623,11 +631,8 @@ def run(state: FlowState, t_end: float, safety: float = 1.0, chunk: int = 20,
     v_cap = fp[FP_C0] if v_cap is None else v_cap
     bounds = np.asarray(state.bounds, dtype=np.float64)
     t_goal = state.time + t_end
-    if state.steps == 0:  # the force limit needs the accelerations of the initial state
-        f = state.fields()
-        fl = state.fluid
-        state.a_max = float(np.sqrt(np.max(f["au"][fl] ** 2 + f["aw"][fl] ** 2))) if fl.any() \
-            else 0.0
+    if state.steps == 0:
+        state.prime()
     while state.time < t_goal * (1.0 - 1e-12):
         name, limit = binding_limit(state.limits())
         step = safety * limit if dt is None else dt

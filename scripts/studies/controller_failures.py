@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from agents import protocol
+from agents.evaluate import _ci as ci  # the evaluator's interval format
 from agents.evaluate import evaluate_agents
 from lpbf_env.io import atomic_write, code_version, dumps, utc_now
 
@@ -140,10 +141,6 @@ def table(results: dict, seeds: list[int]) -> tuple[list[dict], str]:
                 ref = scores([e for e in base_eps if e["agent"] == arm], layers)
                 row["ratio_to_default_plant"] = protocol.paired(rms, ref)
             rows.append(row)
-
-    def ci(b):
-        return (f"{b['mean'] * 1e6:.2f} [{b['lo'] * 1e6:.2f}, {b['hi'] * 1e6:.2f}]"
-                if np.isfinite(b["mean"]) else "-")
 
     def what(r):
         parts = []

@@ -38,27 +38,32 @@ def tasks() -> list[dict]:
     return [{"integrator": i, "dx": dx} for i in sl.INTEGRATORS for dx in sl.DXS]
 
 
+def edges(cells: list[dict]) -> dict:
+    """Per dx (m) of one integrator's cells (JSON): :func:`step_limits.boundary` (the
+    largest ratio up to which every cell is stable, the smallest that diverged), with
+    the column's cells sorted by ratio; None for a column that failed throughout."""
+    out = {}
+    for dx, b in sl.boundary([sl.Cell(**c) for c in cells]).items():
+        col = sorted((c for c in cells if c["dx"] == dx), key=lambda c: c["ratio"])
+        out[dx] = None if all(c["status"] == sl.FAILED for c in col) else {**b, "column": col}
+    return out
+
+
 def summarise(cells: list[dict]) -> dict:
     """Per integrator: the plant's ratio and, per dx (um), the measured boundary."""
     out = {}
     for integ in sl.INTEGRATORS:
         mine = [c for c in cells if c["integrator"] == integ]
         rows = {}
-        for dx in sorted({c["dx"] for c in mine}):
-            col = sorted((c for c in mine if c["dx"] == dx), key=lambda c: c["ratio"])
-            if all(c["status"] == sl.FAILED for c in col):
-                rows[f"{dx * 1e6:g}"] = {"failed": col[0]["message"]}
+        for dx, e in edges(mine).items():
+            if e is None:
+                rows[f"{dx * 1e6:g}"] = {"failed": next(c["message"] for c in mine
+                                                        if c["dx"] == dx)}
                 continue
-            stable_to = None
-            for c in col:
-                if c["status"] != sl.STABLE:
-                    break
-                stable_to = c["ratio"]
-            div = [c["ratio"] for c in col if c["status"] == sl.DIVERGED]
             plant = sl.plant_ratio(integ, dx)
-            at_plant = min(col, key=lambda c: abs(c["ratio"] - plant))
-            rows[f"{dx * 1e6:g}"] = {"stable_up_to": stable_to,
-                                     "first_diverged": min(div) if div else None,
+            at_plant = min(e["column"], key=lambda c: abs(c["ratio"] - plant))
+            rows[f"{dx * 1e6:g}"] = {"stable_up_to": e["stable_up_to"],
+                                     "first_diverged": e["first_diverged"],
                                      "plant_ratio": plant,
                                      "status_at_plant_ratio": at_plant["status"],
                                      "error_at_plant_ratio": at_plant["error"]}
@@ -83,26 +88,24 @@ def draw(cells: list[dict], path: Path) -> None:
             if pts:
                 xs, ys = zip(*pts, strict=True)
                 ax.scatter(xs, ys, marker=marker, color=colour, s=36)
-        # the measured boundary: halfway (geometric) between the last stable ratio and the next
-        bx, by = [], []
-        for dx in sorted({c["dx"] for c in mine}):
-            col = sorted((c for c in mine if c["dx"] == dx), key=lambda c: c["ratio"])
-            if all(c["status"] == sl.FAILED for c in col):
+        # the measured edges: halfway (geometric) between the last stable ratio and the
+        # next, and the first ratio that diverged
+        bx, by, fx, fy = [], [], [], []
+        for dx, e in edges(mine).items():
+            if e is None:
                 continue
-            for a, b in zip(col, col[1:], strict=False):
-                if a["status"] == sl.STABLE and b["status"] != sl.STABLE:
-                    bx.append(dx * 1e6)
-                    by.append((a["ratio"] * b["ratio"]) ** 0.5)
-                    break
+            ratios = [c["ratio"] for c in e["column"]]
+            last = e["stable_up_to"]
+            if last is not None and last != ratios[-1]:
+                bx.append(dx * 1e6)
+                by.append((last * ratios[ratios.index(last) + 1]) ** 0.5)
+            if e["first_diverged"] is not None:
+                fx.append(dx * 1e6)
+                fy.append(e["first_diverged"])
         if bx:
             ax.plot(bx, by, "-", color="tab:green", lw=1.2, label="measured edge of stable")
-        dxs = [dx * 1e6 for dx in sorted({c["dx"] for c in mine})]
-        first = [min((c["ratio"] for c in mine if c["dx"] * 1e6 == d
-                      and c["status"] == sl.DIVERGED), default=None) for d in dxs]
-        pts = [(d, f) for d, f in zip(dxs, first, strict=True) if f is not None]
-        if pts:
-            ax.plot(*zip(*pts, strict=True), "-", color="tab:red", lw=1.0,
-                    label="measured first divergence")
+        if fx:
+            ax.plot(fx, fy, "-", color="tab:red", lw=1.0, label="measured first divergence")
         ax.axhline(1.0, color="k", lw=1.0, ls="--", label="computed limit")
         ax.axhline(sl.plant_ratio(integ), color="tab:blue", lw=1.0, ls=":",
                    label="plant's step")

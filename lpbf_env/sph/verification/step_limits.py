@@ -117,6 +117,23 @@ class Cell:
             "bound", "steps", "message", "extra")}
 
 
+def _error(integrator: str, run: dict, ref: dict, dx: float) -> float:
+    """``run``'s error against ``ref`` in the integrator's measure (module docstring):
+    the largest temperature difference over the span, the liquid's RMS displacement in
+    dx, or the restitution's relative difference (-)."""
+    if integrator == "conduction":
+        return float(np.max(np.abs(run["T"] - ref["T"])) / (_SPAN[1] - _SPAN[0]))
+    if integrator == "flow":
+        return float(np.sqrt(np.mean((run["x"] - ref["x"]) ** 2
+                                     + (run["z"] - ref["z"]) ** 2)) / dx)
+    return abs(run["restitution"] - ref["restitution"]) / ref["restitution"]
+
+
+def _grain_too_coarse(dx: float) -> bool:
+    """The flow problem's 40 um grain is under the 3.5 dx the thermo-fluid plant accepts."""
+    return 40e-6 < 3.5 * dx
+
+
 def _classify(error: float, bound: float) -> str:
     if not math.isfinite(error):
         raise AssertionError("a finished run returned a non-finite field: a divergence the "
@@ -200,7 +217,7 @@ def conduction_cell(dx: float, ratio: float, reference: dict | None = None) -> C
     if run["message"]:
         return Cell("conduction", dx, ratio, run["dt"], run["limit"], "conduction", DIVERGED,
                     math.inf, CONDUCTION_BOUND, steps, run["message"])
-    err = float(np.max(np.abs(run["T"] - ref["T"])) / (_SPAN[1] - _SPAN[0]))
+    err = _error("conduction", run, ref, dx)
     extra = {"t_max": run["t_max"], "t_min": run["t_min"], "t_extreme": run["t_extreme"]}
     status = _classify(err, CONDUCTION_BOUND)
     message = ""
@@ -222,9 +239,8 @@ def flow_run(dx: float, ratio: float, t_end: float = 10e-6) -> dict:
     from .fluid import molten_grain
 
     st = molten_grain(FluidConfig().surface_model, dx, wall_half=int(round(175e-6 / dx)))
-    f = st.fields()
+    st.prime()  # the initial accelerations, which the force limit reads
     fl = st.fluid
-    st.a_max = float(np.sqrt(np.max(f["au"][fl] ** 2 + f["aw"][fl] ** 2)))
     name, limit = binding_limit(st.limits())
     message = ""
     try:
@@ -238,7 +254,7 @@ def flow_run(dx: float, ratio: float, t_end: float = 10e-6) -> dict:
 
 def flow_cell(dx: float, ratio: float, reference: dict | None = None) -> Cell:
     """A cell of the flow map (``reference``: :func:`flow_run` at the reference ratio)."""
-    if 40e-6 < 3.5 * dx:
+    if _grain_too_coarse(dx):
         return Cell("flow", dx, ratio, math.nan, math.nan, "acoustic", FAILED, math.nan,
                     FLOW_BOUND, 0, f"a 40 um grain is {40e-6 / dx:.2f} dx across, under the "
                     "3.5 dx the thermo-fluid plant accepts")
@@ -248,7 +264,7 @@ def flow_cell(dx: float, ratio: float, reference: dict | None = None) -> Cell:
     if run["message"]:
         return Cell("flow", dx, ratio, run["dt"], run["limit"], run["limit_name"], DIVERGED,
                     math.inf, FLOW_BOUND, run["steps"], run["message"], extra)
-    err = float(np.sqrt(np.mean((run["x"] - ref["x"]) ** 2 + (run["z"] - ref["z"]) ** 2)) / dx)
+    err = _error("flow", run, ref, dx)
     return Cell("flow", dx, ratio, run["dt"], run["limit"], run["limit_name"],
                 _classify(err, FLOW_BOUND), err, FLOW_BOUND, run["steps"], "", extra)
 
@@ -322,7 +338,7 @@ def contact_cell(dx: float, ratio: float, reference: dict | None = None) -> Cell
                     f"(restitution {e:.3g}; no guard of the DEM sees this); time step dt = "
                     f"{run['dt']:.4e} s against the Verlet limit {run['limit']:.4e} s "
                     f"(ratio {ratio:.2f})", extra)
-    err = abs(e - ref["restitution"]) / ref["restitution"]
+    err = _error("contact", run, ref, dx)
     return Cell("contact", dx, ratio, run["dt"], run["limit"], "verlet",
                 _classify(err, CONTACT_BOUND), err, CONTACT_BOUND, run["steps"], "", extra)
 
@@ -351,15 +367,6 @@ def plant_ratio(integrator: str, dx: float = 7e-6) -> float:
     return PLANT_RATIO[integrator]
 
 
-def _reference_error(integrator: str, a: dict, b: dict, dx: float) -> float:
-    """The two reference runs' difference, in the integrator's error measure."""
-    if integrator == "conduction":
-        return float(np.max(np.abs(a["T"] - b["T"])) / (_SPAN[1] - _SPAN[0]))
-    if integrator == "flow":
-        return float(np.sqrt(np.mean((a["x"] - b["x"]) ** 2 + (a["z"] - b["z"]) ** 2)) / dx)
-    return abs(a["restitution"] - b["restitution"]) / b["restitution"]
-
-
 BOUNDS = {"conduction": CONDUCTION_BOUND, "flow": FLOW_BOUND, "contact": CONTACT_BOUND}
 
 
@@ -371,12 +378,12 @@ def column(integrator: str, dx: float, ratios) -> list[Cell]:
     if integrator not in _CELL:
         raise ValueError(f"integrator={integrator!r}: one of {INTEGRATORS}")
     ratios = sorted({float(r) for r in ratios} | {round(plant_ratio(integrator, dx), 4)})
-    if integrator == "flow" and 40e-6 < 3.5 * dx:
+    if integrator == "flow" and _grain_too_coarse(dx):
         return [flow_cell(dx, r) for r in ratios]
     ref = _RUN[integrator](dx, REFERENCE_RATIO[integrator])
     finer = _RUN[integrator](dx, 0.5 * REFERENCE_RATIO[integrator])
     measurable = not (integrator == "contact" and (ref["message"] or ref["diverged"]))
-    ref_err = _reference_error(integrator, ref, finer, dx) if measurable else math.nan
+    ref_err = _error(integrator, ref, finer, dx) if measurable else math.nan
     if measurable and not ref_err <= 0.1 * BOUNDS[integrator]:
         raise AssertionError(f"{integrator} at dx = {dx:g} m: the reference (ratio "
                              f"{REFERENCE_RATIO[integrator]}) differs from a run at half its "
