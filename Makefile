@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 export MPLBACKEND ?= Agg
 
-.PHONY: demo test test-slow bench lint clean
+.PHONY: demo test test-slow bench report lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,10 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) scripts/bench/bench_plant.py --out runs/bench_plant.json
+
+# every figure and table of the speed-accuracy report from cached runs (QUICK=1: a tiny one)
+report: $(STAMP)
+	$(PY) scripts/report.py $(if $(QUICK),--quick,)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -78,11 +78,13 @@ BOUND_MARGIN = 1.0
 """W: a layer whose mean power lies within this of u_min or u_max sits at a bound."""
 
 
-def run_shift(name: str, spec: dict, seeds: list[int], processes: int, out: Path) -> dict:
+def run_shift(name: str, spec: dict, seeds: list[int], processes: int, out: Path,
+              only: list[str] | None = None) -> dict:
     env = {**BASE, **spec.get("env", {})}
     n_layers = int(env.pop("n_layers", 10))
     layers = tuple(spec.get("layers", (3, 10)))
-    res = evaluate_agents(spec.get("arms", ARMS), geometries=[spec.get("geometry", "brick")],
+    arms = {k: v for k, v in spec.get("arms", ARMS).items() if not only or k in only}
+    res = evaluate_agents(arms, geometries=[spec.get("geometry", "brick")],
                           seeds=seeds, fidelities={name: env}, layers=layers,
                           processes=processes, out=out, n_layers=n_layers)
     return {"layers": list(layers), "n_layers": n_layers, "episodes": res["episodes"]}
@@ -141,7 +143,11 @@ def table(results: dict, seeds: list[int]) -> tuple[list[dict], str]:
                 ref = scores([e for e in base_eps if e["agent"] == arm], layers)
                 row["ratio_to_default_plant"] = protocol.paired(rms, ref)
             rows.append(row)
+    return rows, markdown(rows)
 
+
+def markdown(rows: list[dict]) -> str:
+    """The Markdown table of the rows of :func:`table` (also read back from the JSON)."""
     def what(r):
         parts = []
         if r["mismatches"]:
@@ -168,7 +174,7 @@ def table(results: dict, seeds: list[int]) -> tuple[list[dict], str]:
         lines.append(f"| {r['shift']} (layers {r['layers'][0]}-{r['layers'][1]}) | {r['agent']} "
                      f"| {ci(r['layer_rms'])} | {rtxt} | {r['layers_at_bound']} of "
                      f"{r['layers_scored']} | {r['bound_violations']} | {what(r)} |")
-    return rows, "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n"
 
 
 def main() -> None:
@@ -179,7 +185,12 @@ def main() -> None:
     ap.add_argument("--processes", type=int, default=2)
     ap.add_argument("--shifts", default="",
                     help="labels of SHIFTS separated by ';' (labels hold commas; default: all)")
+    ap.add_argument("--arms", default="",
+                    help=f"labels of ARMS separated by ';' (default: all): {list(ARMS)}")
     args = ap.parse_args()
+    only = [w.strip() for w in args.arms.split(";") if w.strip()]
+    if set(only) - set(ARMS):
+        ap.error(f"--arms: unknown {sorted(set(only) - set(ARMS))}; choose from {list(ARMS)}")
     a, _, b = args.seeds.partition("-")
     seeds = list(range(int(a), int(b or a) + 1))
     wanted = [w.strip() for w in args.shifts.split(";") if w.strip()]
@@ -193,9 +204,11 @@ def main() -> None:
     results = {}
     for name in names:
         print(f"\n== {name} ==", flush=True)
-        results[name] = run_shift(name, SHIFTS[name], seeds, args.processes, out)
+        results[name] = run_shift(name, SHIFTS[name], seeds, args.processes, out, only)
     rows, md = table(results, seeds)
-    doc = {"command": "python scripts/studies/controller_failures.py", "date": utc_now(),
+    doc = {"command": "python scripts/studies/controller_failures.py"
+           + (f" --shifts '{args.shifts}'" if args.shifts else "")
+           + (f" --arms '{args.arms}'" if args.arms else ""), "date": utc_now(),
            "code_version": code_version(), "seeds": seeds,
            "aggregation": "mean over seeds of the per-print layer-mean RMS depth error over "
                           "the scored layers; 95 % percentile bootstrap over seeds",
