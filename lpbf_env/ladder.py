@@ -757,6 +757,6 @@ def plot_ladder(ladder: Ladder, path: str | Path, metric: str = "depth_layer") -
     ax.set_ylabel(f"error against {ladder.reference} ({mt.shown})")
     ax.set_title(f"{metric}: {mt.description}", fontsize=9)
     ax.set_ylim(bottom=0)
-    ax.legend(fontsize=8, loc="center right")
+    ax.legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     return save_figure(fig, path)
