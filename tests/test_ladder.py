@@ -292,6 +292,9 @@ def test_shipped_ladder_answers_every_job_or_says_why():
         except LookupError as exc:
             assert "no evidence" in str(exc)
             continue
+        except ValueError as exc:  # only the closed loop can leave every rung out
+            assert job == "controller-tuning" and "no rung within" in str(exc)
+            continue
         assert rec.rung in ladder.rungs
         for e in rec.evidence.values():
             assert e["error"] <= e["tolerance"]
