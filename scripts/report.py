@@ -71,16 +71,28 @@ class Context:
         return str(Path(path).resolve().relative_to(self.out_dir.resolve()))
 
 
-def _study(ctx: Context, title: str, script: str, name: str, args: tuple[str, ...] = ()
-           ) -> tuple[dict | None, str]:
-    """The cached JSON ``docs/figures/<name>`` of a study, run first if it is missing
-    (never in a quick report): (its content, "") or (None, a section saying it is missing)."""
-    path = FIGURES / name
-    if not path.exists() and not ctx.quick:
-        subprocess.run([sys.executable, str(ROOT / script), *args], check=True, cwd=ROOT)
-    if not path.exists():
-        return None, f"## {title}\n\nmissing: run `python {script}`\n"
-    return json.loads(path.read_text()), ""
+@dataclass(frozen=True)
+class Study:
+    """A study whose cached JSON (``docs/figures/<json_name>``) a report section is
+    drawn from: its title, its script (run when the JSON is missing, never in a quick
+    report, with ``args``) and ``render(ctx, doc)``, the section's body."""
+
+    title: str
+    script: str
+    json_name: str
+    render: Callable[[Context, dict], list[str]]
+    args: tuple[str, ...] = ()
+
+    def __call__(self, ctx: Context, bar: tqdm) -> str:
+        path = FIGURES / self.json_name
+        if not path.exists() and not ctx.quick:
+            subprocess.run([sys.executable, str(ROOT / self.script), *self.args], check=True,
+                           cwd=ROOT)
+        if not path.exists():
+            return f"## {self.title}\n\nmissing: run `python {self.script}`\n"
+        body = self.render(ctx, json.loads(path.read_text()))
+        bar.update()
+        return "\n".join([f"## {self.title}", "", *body, ""])
 
 
 THERMAL_REFERENCE = "thermal-packing-dx5"
@@ -155,17 +167,10 @@ def stage_ladder(ctx: Context, bar: tqdm) -> str:
     return "\n".join(lines)
 
 
-def stage_stability(ctx: Context, bar: tqdm) -> str:
-    bar.total = 2
-    title = "Stability map: where the integrators fail"
-    doc, missing = _study(ctx, title, "scripts/studies/stability_map.py", "stability_map.json",
-                          ("--resume",))
-    if doc is None:
-        return missing
-    bar.update()
+def _stability(ctx: Context, doc: dict) -> list[str]:
     fig = ctx.fig_dir / "stability_map.png"
     _module("scripts/studies/stability_map.py").draw(doc["cells"], fig)
-    lines = [f"## {title}", "", f"![stability map]({ctx.rel(fig)})", "",
+    lines = [f"![stability map]({ctx.rel(fig)})", "",
              "| integrator | dx (um) | plant's ratio | stable up to | first diverged | "
              "at the plant's ratio |", "| --- | --- | --- | --- | --- | --- |"]
     for integ, rows in doc["summary"].items():
@@ -177,51 +182,38 @@ def stage_stability(ctx: Context, bar: tqdm) -> str:
             lines.append(f"| {integ} | {dx} | {r['plant_ratio']:.3g} | {r['stable_up_to']} | "
                          f"{r['first_diverged']} | {r['status_at_plant_ratio']}, error "
                          f"{r['error_at_plant_ratio']:.2g} |")
-    bar.update()
-    return "\n".join(lines) + "\n"
+    return lines
 
 
-def stage_model_limits(ctx: Context, bar: tqdm) -> str:
-    title = "Where the models fail"
-    doc, missing = _study(ctx, title, "scripts/studies/model_limits.py", "model_limits.json",
-                          ("--resume",))
-    if doc is None:
-        return missing
-    bar.update()
-    return "\n".join([f"## {title}", "", "```", *doc["table"], "```", ""])
+def _model_limits(ctx: Context, doc: dict) -> list[str]:
+    return ["```", *doc["table"], "```"]
 
 
-def stage_failures(ctx: Context, bar: tqdm) -> str:
-    title = "Where the controllers fail"
-    doc, missing = _study(ctx, title, "scripts/studies/controller_failures.py",
-                          "controller_failures.json")
-    if doc is None:
-        return missing
-    md = _module("scripts/studies/controller_failures.py").markdown(doc["rows"])
-    bar.update()
-    return f"## {title}\n\n" + md
+def _failures(ctx: Context, doc: dict) -> list[str]:
+    return [_module("scripts/studies/controller_failures.py").markdown(doc["rows"])]
 
 
-def stage_controllers_chart(ctx: Context, bar: tqdm) -> str:
-    title = "The controllers' chart"
-    doc, missing = _study(ctx, title, "scripts/studies/controllers_chart.py",
-                          "controllers_chart.json")
-    if doc is None:
-        return missing
+def _controllers_chart(ctx: Context, doc: dict) -> list[str]:
     fig = ctx.fig_dir / "controllers_chart.png"
     _module("scripts/studies/controllers_chart.py").draw(doc["rows"], fig)
-    bar.update()
-    return f"## {title}\n\n![controllers]({ctx.rel(fig)})\n"
+    return [f"![controllers]({ctx.rel(fig)})"]
 
 
 STAGES: dict[str, Callable[[Context, tqdm], str]] = {
     "ladder": stage_ladder,
-    "stability map": stage_stability,
-    "model limits": stage_model_limits,
-    "controller failures": stage_failures,
-    "controllers chart": stage_controllers_chart,
+    "stability map": Study("Stability map: where the integrators fail",
+                           "scripts/studies/stability_map.py", "stability_map.json", _stability,
+                           ("--resume",)),
+    "model limits": Study("Where the models fail", "scripts/studies/model_limits.py",
+                          "model_limits.json", _model_limits, ("--resume",)),
+    "controller failures": Study("Where the controllers fail",
+                                 "scripts/studies/controller_failures.py",
+                                 "controller_failures.json", _failures),
+    "controllers chart": Study("The controllers' chart", "scripts/studies/controllers_chart.py",
+                               "controllers_chart.json", _controllers_chart),
 }
 """The report's stages, in order."""
+
 
 
 def main(argv: list[str] | None = None) -> Path:
