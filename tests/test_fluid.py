@@ -522,3 +522,32 @@ def test_hydrostatic_column_finer():
     res = fv.hydrostatic_column(n_x=15, n_z=30, t_end_periods=20.0)
     print(f"hydrostatic column H = 30 dx: error {res['error']:.3%}, speed {res['speed']:.1e}")
     assert res["error"] < 0.02 and res["speed"] < 2e-3
+
+
+def test_near_rows_keep_every_pair_within_the_radius_in_order():
+    """The rows the 2h passes read are the Verlet rows cut to the radius, in their order
+    (so their sums are those of the whole rows bit for bit)."""
+    from lpbf_env.sph.flow import near_rows
+
+    rng = np.random.default_rng(3)
+    x, z = rng.uniform(0.0, 1.0, 400), rng.uniform(0.0, 1.0, 400)
+    indptr, indices = build_csr(x, z, 0.2)
+    ptr, idx = near_rows(indptr, indices, x, z, 0.08)
+    assert ptr[-1] < indptr[-1]  # something was cut
+    for i in range(x.size):
+        row = indices[indptr[i]:indptr[i + 1]]
+        keep = row[np.hypot(x[i] - x[row], z[i] - z[row]) < 0.08]
+        assert np.array_equal(idx[ptr[i]:ptr[i + 1]], keep)
+
+
+def test_prime_takes_the_accelerations_without_the_virial():
+    """The force limit's first acceleration comes from the same evaluation whether or not
+    the diagnostic mechanical pressure (the virial, summed in Python) is computed."""
+    st = fv.square_patch(n=12, surface_model="meanfield")[0]
+    full = st.fields()
+    quick = st.fields(mechanical_pressure=False)
+    assert "p_mech" in full and "p_mech" not in quick
+    for key in ("au", "aw", "p", "c"):
+        assert np.array_equal(full[key], quick[key]), key
+    st.prime()
+    assert st.a_max == float(np.sqrt(np.max(full["au"] ** 2 + full["aw"] ** 2)))

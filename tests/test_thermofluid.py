@@ -367,3 +367,26 @@ def test_retired_model_choices_are_unknown_keys():
     plant = ThermoFluidPlant(make_config(**SMALL, sound_speed=80.0, carman_kozeny=2e9))
     assert plant.params == FluidParams.from_config(plant.cfg.fluid, plant.cfg.material)
     assert (plant.params.sound_speed, plant.params.carman_kozeny) == (80.0, 2e9)
+
+
+def test_skipping_the_properties_pass_after_a_flow_call_changes_nothing(monkeypatch):
+    """After a flow call the plant updates the properties of the particles whose H it
+    changed and the next thermal call skips its pass over every particle (``fresh``);
+    forcing that pass back gives the same print bit for bit."""
+    from lpbf_env.sph.thermal_plant import ThermalPlant
+
+    fast, fast_results = _print(layers=2)
+    calls = {"fresh": 0}
+    original = ThermalPlant._advance_call
+
+    def full_pass(self, *args, **kw):
+        calls["fresh"] += int(bool(args[8] if len(args) > 8 else kw.get("fresh", False)))
+        return original(self, *args[:8], fresh=False)
+
+    monkeypatch.setattr(ThermalPlant, "_advance_call", full_pass)
+    slow, slow_results = _print(layers=2)
+    assert calls["fresh"] > 100  # the skipped passes were the common case
+    for name in ("H", "T", "k", "kind", "x", "z", "u", "w", "rho"):
+        assert np.array_equal(getattr(fast.particles, name), getattr(slow.particles, name)), name
+    for a, b in zip(fast_results, slow_results, strict=True):
+        assert np.array_equal(a.depth, b.depth) and a.theta_next == b.theta_next

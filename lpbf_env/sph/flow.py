@@ -64,6 +64,7 @@ from .fluid import (
     volumes_and_pressure,
     wall_state_range,
 )
+from .kernels import SUPPORT
 from .mean_field import cohesion_range, virial_pressure
 from .stability import StabilityError, binding_limit, flow_dt_limits
 from .surface import (
@@ -118,13 +119,15 @@ _RATES_ONLY, _PREDICT, _CORRECT = range(3)
 
 @nb.njit(cache=True)
 def _surface_and_walls(lo, hi, select, marangoni, S, mass, phase, T, indptr, indices, fp, G, F,
-                       P, pair_f):
+                       P, pair_f, cptr, cidx):
     """First pass of an evaluation over the particles ``lo`` to ``hi`` - 1 of the state S:
     ghost velocities and diagnostic pressure of the walls (p and rho written into S); for the
     particles with ``select`` set, the kernel sum, colour gradient and, if
     ``marangoni``, the corrected grad T in one neighbour loop that also records the
-    pair cache, then the normals; for the fluid, the mean-field cohesion's pair sums
-    (:func:`.mean_field.cohesion_range`). Each particle writes only its own entries."""
+    pair cache, then the normals, all over the rows ``indptr``/``indices`` (every
+    neighbour within 2h); for the fluid, the mean-field cohesion's pair sums
+    (:func:`.mean_field.cohesion_range`) over the rows ``cptr``/``cidx``, which reach 2H.
+    Each particle writes only its own entries."""
     x, z, u, w, rho, vol, p = S
     ug, wg, c, gcx, gcz, nx, nz, gtx, gtz, kappa, rd, cohx, cohz = G
     reliable, member = F
@@ -136,7 +139,7 @@ def _surface_and_walls(lo, hi, select, marangoni, S, mass, phase, T, indptr, ind
                  gtz, pair_end, pair_j, pair_f)
     normals_range(lo, hi, select, gcx, gcz, h, fp[FP_NTH], nx, nz, reliable)
     if fp[FP_MFA] != 0.0:
-        cohesion_range(lo, hi, member, x, z, mass, indptr, indices, fp[FP_MFH], fp[FP_MFB],
+        cohesion_range(lo, hi, member, x, z, mass, cptr, cidx, fp[FP_MFH], fp[FP_MFB],
                        cohx, cohz)
 
 
@@ -274,11 +277,11 @@ def _rates_and_update(lo, hi, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
 
 @nb.njit(cache=True, parallel=True)
 def _surface_and_walls_threaded(bounds, select, marangoni, S, mass, phase, T, indptr, indices,
-                                fp, G, F, P, pair_f):
+                                fp, G, F, P, pair_f, cptr, cidx):
     """:func:`_surface_and_walls` over the chunks ``bounds`` in parallel."""
     for t in nb.prange(bounds.shape[0] - 1):
         _surface_and_walls(bounds[t], bounds[t + 1], select, marangoni, S, mass, phase, T,
-                           indptr, indices, fp, G, F, P, pair_f)
+                           indptr, indices, fp, G, F, P, pair_f, cptr, cidx)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -356,19 +359,54 @@ def walls_see_fluid(indptr, indices, phase):
 
 
 @nb.njit(cache=True)
+def near_rows(indptr, indices, x, z, radius):
+    """The rows of ``indptr``/``indices`` cut to the neighbours closer than ``radius`` (m)
+    at the positions ``x``, ``z``, in their order: (indptr, indices). With the positions
+    the list was built at and ``radius`` = 2h + skin, the cut rows hold every pair that can
+    come within 2h before the list's next rebuild (the same skin test), so the passes that
+    reach only 2h read them instead of rows that reach the cohesion's 2H, over the same
+    pairs in the same order: bit for bit the sums of the full rows."""
+    n = indptr.shape[0] - 1
+    r2 = radius * radius
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    for i in range(n):
+        k = 0
+        for q in range(indptr[i], indptr[i + 1]):
+            j = indices[q]
+            ex = x[i] - x[j]
+            ez = z[i] - z[j]
+            if ex * ex + ez * ez < r2:
+                k += 1
+        ptr[i + 1] = ptr[i] + k
+    idx = np.empty(ptr[n], dtype=np.int64)
+    for i in range(n):
+        m = ptr[i]
+        for q in range(indptr[i], indptr[i + 1]):
+            j = indices[q]
+            ex = x[i] - x[j]
+            ez = z[i] - z[j]
+            if ex * ex + ez * ez < r2:
+                idx[m] = j
+                m += 1
+    return ptr, idx
+
+
+@nb.njit(cache=True)
 def _evaluate_into(threaded, bounds_a, bounds_b, select, mode, dt, marangoni, E, B, S, mass,
-                   phase, T, fof, H, indptr, indices, fp, G, F, P, pair_f, R, ledger):
+                   phase, T, fof, H, indptr, indices, fp, G, F, P, pair_f, R, ledger, cptr,
+                   cidx):
     """Both passes of one evaluation at the state E (volumes and fluid pressures of E
-    already set), serial or threaded."""
+    already set), serial or threaded; the cohesion's pair sums over ``cptr``/``cidx``, the
+    rest over ``indptr``/``indices`` (:func:`_surface_and_walls`)."""
     if threaded:
         _surface_and_walls_threaded(bounds_a, select, marangoni, E, mass, phase, T, indptr,
-                                    indices, fp, G, F, P, pair_f)
+                                    indices, fp, G, F, P, pair_f, cptr, cidx)
         _rates_and_update_threaded(bounds_b, mode, dt, E, B, S, mass, phase, T, fof, H, indptr,
                                    indices, fp, G, F, P, pair_f, R, ledger)
     else:
         n = phase.shape[0]
         _surface_and_walls(0, n, select, marangoni, E, mass, phase, T, indptr, indices, fp, G,
-                           F, P, pair_f)
+                           F, P, pair_f, cptr, cidx)
         _rates_and_update(0, n, mode, dt, E, B, S, mass, phase, T, fof, H, indptr, indices, fp,
                           G, F, P, pair_f, R, ledger)
 
@@ -393,7 +431,7 @@ def evaluate(x, z, u, w, rho, mass, phase, T, indptr, indices, fp, marangoni, vo
     every = np.ones(n, dtype=np.int8)  # the surface geometry of the walls too
     _evaluate_into(threaded, bounds_a, bounds_b, every, _RATES_ONLY, 0.0, marangoni, S, S, S,
                    mass, phase, T, vol, vol, indptr, indices, fp, G, (reliable, member), P,
-                   np.zeros(indices.shape[0]), R, np.zeros((_N_ROWS, 0)))
+                   np.zeros(indices.shape[0]), R, np.zeros((_N_ROWS, 0)), indptr, indices)
 
 
 @nb.njit(cache=True)
@@ -417,6 +455,9 @@ def _check(x, z, u, w, rho, phase, rho0, v_cap, rho_tol, bounds):
 def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_ref, z_ref,
             indptr, indices, v_cap, rho_tol, bounds, energy, reach):
     """Advance the fluid particles ``n_steps`` predictor-corrector steps of ``dt`` (s).
+
+    The passes that reach only 2h read the Verlet rows cut to 2h + skin
+    (:func:`near_rows`), the mean-field cohesion the whole rows, which reach its 2H.
 
     Returns (status, particle, steps done, indptr, indices, rebuilds, a_max m/s^2,
     v_max m/s); ``energy`` accumulates the ledger (J/m): heat of the viscous and
@@ -448,21 +489,29 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
     R = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
          np.zeros(n), np.zeros(n))
     ledger = np.zeros((_N_ROWS, n))
-    # the evaluations read the list with the walls' rows cut to their fluid neighbours
+    # the evaluations read the list with the walls' rows cut to their fluid neighbours,
+    # and the passes that reach 2h those rows cut to 2h + skin (at the positions the list
+    # was built at)
+    near = SUPPORT * fp[FP_H] + skin
     lptr, lidx = walls_see_fluid(indptr, indices, phase)
-    P = (np.zeros(n, dtype=np.int64), np.zeros(lidx.shape[0], dtype=np.int64))
-    pair_f = np.zeros(lidx.shape[0])
+    nptr, nidx = near_rows(lptr, lidx, x_ref, z_ref, near)
+    P = (np.zeros(n, dtype=np.int64), np.zeros(nidx.shape[0], dtype=np.int64))
+    pair_f = np.zeros(nidx.shape[0])
     n_threads = _thread_count() if n >= PARALLEL_MIN else 1
     threaded = n_threads > 1
-    bounds_a = _chunks(lptr, phase, n_threads, _WALL_COST_A)
-    bounds_b = _chunks(lptr, phase, n_threads, _WALL_COST_B)
+    # the first pass's cost per particle: its 2H rows when it sums the cohesion, its 2h
+    # rows otherwise; the second pass's: its 2h rows
+    bounds_a = _chunks(lptr if fp[FP_MFA] != 0.0 else nptr, phase, n_threads, _WALL_COST_A)
+    bounds_b = _chunks(nptr, phase, n_threads, _WALL_COST_B)
     rebuilds = 0
     a_max = 0.0
     for s in range(n_steps):
         _evaluate_into(threaded, bounds_a, bounds_b, member, _PREDICT, dt, marangoni, S0, S0, S1,
-                       mass, phase, T, fof, H, lptr, lidx, fp, G, F, P, pair_f, R, ledger)
+                       mass, phase, T, fof, H, nptr, nidx, fp, G, F, P, pair_f, R, ledger, lptr,
+                       lidx)
         _evaluate_into(threaded, bounds_a, bounds_b, member, _CORRECT, dt, marangoni, S1, S0, S1,
-                       mass, phase, T, fof, H, lptr, lidx, fp, G, F, P, pair_f, R, ledger)
+                       mass, phase, T, fof, H, nptr, nidx, fp, G, F, P, pair_f, R, ledger, lptr,
+                       lidx)
         a_max = 0.0
         for i in range(n):
             if phase[i] != FLUID:
@@ -481,10 +530,12 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
         if rebuilt:  # the only allocations inside the loop: the new lists and their cache
             rebuilds += 1
             lptr, lidx = walls_see_fluid(indptr, indices, phase)
-            P = (P[0], np.zeros(lidx.shape[0], dtype=np.int64))
-            pair_f = np.zeros(lidx.shape[0])
-            bounds_a = _chunks(lptr, phase, n_threads, _WALL_COST_A)
-            bounds_b = _chunks(lptr, phase, n_threads, _WALL_COST_B)
+            nptr, nidx = near_rows(lptr, lidx, x_ref, z_ref, near)
+            P = (P[0], np.zeros(nidx.shape[0], dtype=np.int64))
+            pair_f = np.zeros(nidx.shape[0])
+            bounds_a = _chunks(lptr if fp[FP_MFA] != 0.0 else nptr, phase, n_threads,
+                               _WALL_COST_A)
+            bounds_b = _chunks(nptr, phase, n_threads, _WALL_COST_B)
     v2 = 0.0
     for i in range(n):
         if phase[i] == FLUID:
@@ -578,12 +629,14 @@ class FlowState:
         return mechanical_energy(self.x, self.z, self.u, self.w, self.rho, self.mass, self.phase,
                                  self.fp)
 
-    def fields(self) -> dict:
+    def fields(self, mechanical_pressure: bool = True) -> dict:
         """Pressure (Pa; ``p_mech`` the mechanical pressure of the Laplace law: the
         equation of state's plus the mean-field pair force's virial,
         :func:`.mean_field.virial_pressure`, which vanishes on a uniform liquid), kernel sum c (-),
         normals, reliability and curvature (1/m) of the current state (one evaluation of
-        the equations; walls get their diagnostic pressure, extrapolated from the fluid)."""
+        the equations; walls get their diagnostic pressure, extrapolated from the fluid).
+        ``mechanical_pressure=False`` leaves ``p_mech`` out (the virial is a diagnostic
+        summed pair by pair in Python: the costliest part of a call)."""
         n = self.x.size
         out = {k: np.zeros(n) for k in ("vol", "p", "ug", "wg", "c", "gcx", "gcz", "nx", "nz",
                                         "kappa", "gtx", "gtz", "drho", "au", "aw", "sx", "sz",
@@ -598,6 +651,8 @@ class FlowState:
                  out["sx"], out["sz"], out["q"], out["pw"])
         out["reliable"] = reliable.astype(bool)
         out["rho"] = rho
+        if not mechanical_pressure:
+            return out
         out["p_mech"] = out["p"].copy()
         if self.fp[FP_MFA] != 0.0:
             out["p_mech"] += virial_pressure(self.x, self.z, self.mass, out["vol"],
@@ -607,7 +662,7 @@ class FlowState:
     def prime(self) -> None:
         """Set ``a_max`` (m/s^2) from the accelerations of the current state: the force
         limit needs them before the first step (:func:`run` does this at step 0)."""
-        f = self.fields()
+        f = self.fields(mechanical_pressure=False)
         fl = self.fluid
         self.a_max = float(np.sqrt(np.max(f["au"][fl] ** 2 + f["aw"][fl] ** 2))) if fl.any() \
             else 0.0

@@ -66,7 +66,7 @@ def _check(T, kind, t_lo, t_hi):
 def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx, top_idx, col_x,
             col_ptr, mat, dt, n_steps, t0, x_laser0, speed, line_power, beam_radius, beta, dx,
             emissivity, h_conv, t_amb, trace_stride, step0, trace, trace_pos, t_lo, t_hi,
-            check_every, energy):
+            check_every, energy, fresh=False):
     """Advance ``n_steps`` steps of ``dt`` (s) at constant absorbed ``line_power`` (W/m).
 
     ``trace`` (n, 5) receives rows (t s, depth cells, length cells, peak T K, beam x m)
@@ -74,7 +74,11 @@ def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx
     are those of the final H (the next step's properties); ``energy``
     (:data:`N_ENERGY`,) accumulates laser input, surface losses and base-plate outflow (J/m; entries
     :data:`E_LASER`, :data:`E_LOSSES`, :data:`E_BASE_PLATE`).
-    Returns (status, particle, global step at failure, new trace_pos).
+    ``fresh``: T, k and kind are already those of H (a call that follows one that
+    returned them, where only particles whose properties the caller updated changed H);
+    the first pass over every particle is then skipped, which changes nothing (the
+    properties are a function of H and the kind, and applying them twice gives the
+    same). Returns (status, particle, global step at failure, new trace_pos).
     """
     if n_steps <= 0:
         return OK, -1, step0, trace_pos
@@ -83,7 +87,8 @@ def advance(H, T, k, kind, grain, mass, z, ix, iz, indptr, indices, G, fixed_idx
     Ta, ka, kinda = T, k, kind
     Tb, kb, kindb = np.empty_like(T), np.empty_like(k), kind.copy()
     swapped = False
-    update_properties(H, kind, mat, T, k)
+    if not fresh:
+        update_properties(H, kind, mat, T, k)
     for s in range(n_steps):
         gstep = step0 + s
         t = t0 + s * dt
@@ -144,16 +149,16 @@ def _into_callers(swapped, Ta, ka, kinda, T, k, kind):
 
 def advance_set(parts, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius, beta,
                 emissivity, h_conv, t_amb, trace_stride, step0, trace, trace_pos, t_lo, t_hi,
-                check_every, energy, z_laser=None):
+                check_every, energy, z_laser=None, fresh=False):
     """:func:`advance` on the arrays of a :class:`.particles.ParticleSet` (same arguments
     and return value, with the particle state and derived structures taken from ``parts``).
     ``z_laser`` (m, per particle): the heights the laser measures its Beer-Lambert
     depth from (default the particles' z; moving particles pass their metal heights,
-    :meth:`.thermofluid.MovingParticleSet._heights`)."""
+    :meth:`.thermofluid.MovingParticleSet._heights`). ``fresh``: see :func:`advance`."""
     return advance(
         parts.H, parts.T, parts.k, parts.kind, parts.grain, parts.mass,
         parts.z if z_laser is None else z_laser, parts.ix, parts.iz,
         parts.indptr, parts.indices, parts.G, parts.fixed_idx, parts.top_idx, parts.col_x,
         parts.col_ptr, mat, dt, n_steps, t0, x0, speed, line_power, beam_radius, beta,
         parts.dx, emissivity, h_conv, t_amb, trace_stride, step0, trace, trace_pos, t_lo, t_hi,
-        check_every, energy)
+        check_every, energy, fresh)

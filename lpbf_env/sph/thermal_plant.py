@@ -492,8 +492,10 @@ class ThermalPlant:
         """Heights (m) the Beer-Lambert source measures depth from; None: particle z."""
         return None
 
-    def _advance(self, n_steps, t0, x0, line_power, step, trace, tpos, energy):
-        """``n_steps`` thermal steps of ``self.dt`` from time ``t0`` (s), beam at ``x0`` (m).
+    def _advance(self, n_steps, t0, x0, line_power, step, trace, tpos, energy, fresh=False):
+        """``n_steps`` thermal steps of ``self.dt`` from time ``t0`` (s), beam at ``x0`` (m);
+        ``fresh``: the particles' T, k and kind are those of their H already
+        (:func:`.integrator.advance`).
 
         With the laser off the stretch runs in chunks of about ``_CHUNK_WORK``
         particle-neighbour updates, so that Ctrl-C is handled between two Numba calls;
@@ -503,14 +505,16 @@ class ThermalPlant:
         start), so the results are bit-identical."""
         per_call = max(1, int(_CHUNK_WORK / max(1.0, self.particles.n * self._neighbours)))
         if line_power > 0.0 or n_steps <= per_call:
-            return self._advance_call(n_steps, t0, x0, line_power, step, trace, tpos, energy)
+            return self._advance_call(n_steps, t0, x0, line_power, step, trace, tpos, energy,
+                                      fresh)
         speed, dt, stride = self.cfg.process.scan_speed, self.dt, self.trace_stride
         done = 0
         while done < n_steps:
             n = min(per_call, n_steps - done)
             row0 = tpos
             tpos, step_end = self._advance_call(n, t0 + done * dt, x0 + done * dt * speed,
-                                                line_power, step, trace, tpos, energy)
+                                                line_power, step, trace, tpos, energy,
+                                                fresh or done > 0)
             if tpos > row0:  # the steps g with (g + 1) % stride == 0, in order
                 g = np.arange(step, step + n)
                 s = (g[(g + 1) % stride == 0][:tpos - row0] - (step - done)).astype(np.float64)
@@ -520,7 +524,8 @@ class ThermalPlant:
             done += n
         return tpos, step
 
-    def _advance_call(self, n_steps, t0, x0, line_power, step, trace, tpos, energy):
+    def _advance_call(self, n_steps, t0, x0, line_power, step, trace, tpos, energy,
+                      fresh=False):
         parts, cfg = self.particles, self.cfg
         self.threads.apply()
         t_call = time.perf_counter()
@@ -530,7 +535,7 @@ class ThermalPlant:
             parts, self.mat, self.dt, n_steps, t0, x0, cfg.process.scan_speed, line_power,
             cfg.laser.beam_radius, cfg.laser.extinction, cfg.material.emissivity,
             cfg.material.h_convection, t_amb, self.trace_stride, step, trace, tpos, t_lo, T_CAP,
-            _CHECK_EVERY, energy, z_laser=self._laser_heights())
+            _CHECK_EVERY, energy, z_laser=self._laser_heights(), fresh=fresh)
         if status != OK:
             what = {NONFINITE: "a non-finite temperature (K)",
                     TOO_COLD: f"temperature (K) below the coldest boundary minus {_COLD_SLACK} K",

@@ -231,6 +231,8 @@ class ThermoFluidPlant(ThermalPlant):
         laser may create some), each followed by the flow over that step."""
         done = 0
         speed = self.cfg.process.scan_speed
+        # after a flow call the properties are those of H (it updates the ones it changed)
+        fresh = False
         while done < n_steps:
             t_done, x_done = t0 + done * self.dt, x0 + done * self.dt * speed
             liquid = self._liquid()
@@ -238,7 +240,7 @@ class ThermoFluidPlant(ThermalPlant):
                 # without liquid and without a source nothing can melt (maximum
                 # principle): the rest of the stretch is pure conduction in one call
                 return super()._advance(n_steps - done, t_done, x_done, line_power, step,
-                                        trace, tpos, energy)
+                                        trace, tpos, energy, fresh)
             # moved particles can lower the conduction limit below the layer's step:
             # the step is then split so that each part stays under the limit
             k = max(1, math.ceil(self.dt / (self.cfg.resolution.dt_safety
@@ -247,13 +249,14 @@ class ThermoFluidPlant(ThermalPlant):
             self.dt = dt / k
             try:
                 tpos, step = super()._advance(k, t_done, x_done, line_power, step, trace,
-                                              tpos, energy)
+                                              tpos, energy, fresh)
             finally:
                 self.dt = dt
             self._stats["thermal_substeps"] += k - 1
             done += 1
             if liquid or self._liquid():
                 self._flow(step)
+            fresh = True
         return tpos, step
 
     def _flow(self, step: int) -> None:
@@ -275,6 +278,9 @@ class ThermoFluidPlant(ThermalPlant):
             e = 0.5 * (parts.u[stopped] ** 2 + parts.w[stopped] ** 2) + np.array(
                 [elastic_energy(r, self._fp) for r in parts.rho[stopped]])
             parts.H[stopped] += e
+            # T and k are those of the thermal step's final H (the integrator leaves them
+            # so), except here
+            update_properties_at(s_idx, parts.H, parts.kind, mat, parts.T, parts.k)
             self._ledger[_L_SOLIDIFICATION] += float(np.dot(parts.mass[stopped], e))
             parts.u[stopped] = 0.0
             parts.w[stopped] = 0.0
@@ -298,10 +304,6 @@ class ThermoFluidPlant(ThermalPlant):
         d, _ = cKDTree(np.column_stack([xl, zl])).query(
             np.column_stack([parts.x[cand], parts.z[cand]]), distance_upper_bound=reach)
         idx = cand[d <= reach]
-        # T and k are those of the thermal step's final H (the integrator leaves them so),
-        # except where the stopped particles' kinetic energy went into H
-        if stopped.any():
-            update_properties_at(s_idx, parts.H, parts.kind, mat, parts.T, parts.k)
         p = self.cfg.process
         pad = 20.0 * parts.dx
         st = FlowState(
@@ -318,6 +320,8 @@ class ThermoFluidPlant(ThermalPlant):
         parts.x[idx], parts.z[idx] = st.x, st.z
         parts.u[idx], parts.w[idx], parts.rho[idx] = st.u, st.w, st.rho
         parts.H[idx] = st.H
+        # the next thermal step reads T, k and kind of the new H (the others are current)
+        update_properties_at(idx, parts.H, parts.kind, mat, parts.T, parts.k)
         self._ledger[:N_ENERGY] += st.energy
         s = self._stats
         s["flow_steps"] += st.steps
