@@ -11,6 +11,7 @@ from lpbf_env.sph.cells import VerletList
 from lpbf_env.sph.flow import E_SURFACE_WORK, PARALLEL_MIN, FlowState, run
 from lpbf_env.sph.fluid import (
     FLUID,
+    WALL,
     FluidParams,
     elastic_energy,
     pressure_of,
@@ -551,3 +552,44 @@ def test_prime_takes_the_accelerations_without_the_virial():
         assert np.array_equal(full[key], quick[key]), key
     st.prime()
     assert st.a_max == float(np.sqrt(np.max(full["au"] ** 2 + full["aw"] ** 2)))
+
+
+def test_cut_rows_hold_the_pairs_the_predictor_reaches():
+    """A fluid particle running at a wall, its pair just outside 2h now and inside at the
+    predictor's half step: a step gives the same result whether the list was built here or
+    (still valid by the skin test) a skin's length behind, as the whole rows give."""
+    from lpbf_env.config import FluidConfig, MaterialConfig
+    from lpbf_env.sph.cells import DEFAULT_SKIN, rebuild_if_needed
+    from lpbf_env.sph.flow import advance
+
+    dx = 10e-6
+    h = 1.3 * dx
+    par = FluidParams.from_config(FluidConfig(), MaterialConfig())
+    fp = par.array(dx, h)
+    reach, skin = par.list_radius(h, dx), DEFAULT_SKIN * h
+    u0, dt = 5.0, 1e-8
+    eps = 0.125 * dt * u0
+    r_now = 2.0 * h + 2.0 * eps  # outside 2h now, inside at x + dt / 2 u0
+    xw = np.tile([-dx, -2 * dx, -3 * dx], 3)
+    x = np.concatenate([[0.0, r_now], xw])
+    z = np.concatenate([[0.0, 0.0], np.repeat([-dx, 0.0, dx], 3)])
+    phase = np.array([FLUID] + [WALL] * (x.size - 1), dtype=np.int8)
+    n = x.size
+    mass = np.full(n, par.density * dx * dx)
+
+    def step(x_built):
+        xx, zz, u = x.copy(), z.copy(), np.zeros(n)
+        u[0] = u0
+        w, rho, H = np.zeros(n), np.full(n, par.density), np.zeros(n)
+        xr, zr = x_built.copy(), z.copy()
+        ptr, idx, _ = rebuild_if_needed(xr.copy(), zr.copy(), xr, zr, reach, skin,
+                                        np.zeros(n + 1, np.int64), np.zeros(0, np.int64), True)
+        advance(xx, zz, u, w, rho, H, mass, phase, np.full(n, 1700.0), np.ones(n), fp, dt, 1,
+                skin, xr, zr, ptr, idx, par.sound_speed, 0.5, np.array([-1.0, 1.0, -1.0, 1.0]),
+                np.zeros(4), reach)
+        return xx, u, rho, H
+
+    behind = x.copy()
+    behind[0] -= skin - eps  # the pair lay beyond 2h + skin when this list was built
+    for a, b in zip(step(x), step(behind), strict=True):
+        assert np.array_equal(a, b)

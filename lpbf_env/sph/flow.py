@@ -362,10 +362,11 @@ def walls_see_fluid(indptr, indices, phase):
 def near_rows(indptr, indices, x, z, radius):
     """The rows of ``indptr``/``indices`` cut to the neighbours closer than ``radius`` (m)
     at the positions ``x``, ``z``, in their order: (indptr, indices). With the positions
-    the list was built at and ``radius`` = 2h + skin, the cut rows hold every pair that can
-    come within 2h before the list's next rebuild (the same skin test), so the passes that
-    reach only 2h read them instead of rows that reach the cohesion's 2H, over the same
-    pairs in the same order: bit for bit the sums of the full rows."""
+    the list was built at and ``radius`` = 2h + skin + dt v_cap, the cut rows hold every
+    pair that can come within 2h before the list's next rebuild, at the corrected positions
+    (the skin test) and at the predictor's, half a step of at most v_cap further on; so the
+    passes that reach only 2h read them instead of rows that reach the cohesion's 2H, over
+    the same pairs in the same order: bit for bit the sums of the full rows."""
     n = indptr.shape[0] - 1
     r2 = radius * radius
     ptr = np.zeros(n + 1, dtype=np.int64)
@@ -490,9 +491,10 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
          np.zeros(n), np.zeros(n))
     ledger = np.zeros((_N_ROWS, n))
     # the evaluations read the list with the walls' rows cut to their fluid neighbours,
-    # and the passes that reach 2h those rows cut to 2h + skin (at the positions the list
-    # was built at)
-    near = SUPPORT * fp[FP_H] + skin
+    # and the passes that reach 2h those rows cut to 2h + skin + dt v_cap at the positions
+    # the list was built at: the skin test bounds the corrected positions, and the
+    # predictor's lie up to dt / 2 |v| (|v| <= v_cap, checked every step) further on
+    near = SUPPORT * fp[FP_H] + skin + dt * v_cap
     lptr, lidx = walls_see_fluid(indptr, indices, phase)
     nptr, nidx = near_rows(lptr, lidx, x_ref, z_ref, near)
     P = (np.zeros(n, dtype=np.int64), np.zeros(nidx.shape[0], dtype=np.int64))
