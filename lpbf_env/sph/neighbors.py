@@ -157,7 +157,34 @@ def update_rows(x, z, radius, indptr, indices, payload, perm, dirty, moved):
     new_idx = np.empty(new_ptr[-1], dtype=np.int64)
     new_pay = np.zeros(new_ptr[-1], dtype=np.float64)
     bad = np.zeros(n, dtype=np.bool_)
-    for i in nb.prange(n):
+    # the rows that can change: the dirty ones, the relabelled block [lo, hi] and the rows
+    # holding a label of the block (its neighbours: the graph is symmetric). The rows
+    # before and after are the old ones, at the same labels, shifted in the arrays:
+    # copied whole instead of entry by entry
+    a0 = n
+    a1 = -1
+    for i in range(n):
+        if dirty[i]:
+            a0 = min(a0, i)
+            a1 = max(a1, i)
+    if hi >= lo:
+        a0 = min(a0, lo)
+        a1 = max(a1, hi)
+        for q in range(indptr[lo], indptr[hi + 1]):
+            a0 = min(a0, indices[q])
+            a1 = max(a1, indices[q])
+    if a1 < a0:  # nothing moved or changed: the old lists
+        a0 = n
+        a1 = n - 1
+    head = indptr[a0]  # the rows before a0 are unchanged and unshifted
+    new_idx[:head] = indices[:head]
+    new_pay[:head] = payload[:head]
+    tail_old = indptr[a1 + 1]
+    tail_new = new_ptr[a1 + 1]
+    m = indptr[n] - tail_old
+    new_idx[tail_new:tail_new + m] = indices[tail_old:tail_old + m]
+    new_pay[tail_new:tail_new + m] = payload[tail_old:tail_old + m]
+    for i in nb.prange(a0, a1 + 1):
         p0 = new_ptr[i]
         p1 = new_ptr[i + 1]
         if not dirty[i]:
