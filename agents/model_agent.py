@@ -26,6 +26,7 @@ from agents.base import BaseAgent
 from agents.estimation import DEFAULT_NOISE, BiasKalman, BiasNoise
 from agents.lpv import LPVModel
 from agents.lpv.fast import layer_bias, model_at
+from agents.lpv.model import steady_gain_offset
 from agents.lpv.shipped import (
     PLANT_FIELDS,
     PROCESS_FIELDS,
@@ -267,14 +268,8 @@ class ModelAgent(BaseAgent):
         melt through the new layer)."""
         A, B, c, _ = model_at(*self._knots, float(theta))
         c[0] += self.disturbance
-        # first row of (I - A)^-1, written out for the 2 x 2 case
-        det = (1.0 - A[0, 0]) * (1.0 - A[1, 1]) - A[0, 1] * A[1, 0]
-        if det != 0.0 and math.isfinite(det):
-            gain = ((1.0 - A[1, 1]) * B[0] + A[0, 1] * B[1]) / det
-            offset = ((1.0 - A[1, 1]) * c[0] + A[0, 1] * c[1]) / det
-            u = (self._target_depth - offset) / gain if gain > 0 else self.power_max
-        else:
-            gain, offset, u = 0.0, 0.0, self.power_max
+        gain, offset = steady_gain_offset(A, B, c)
+        u = (self._target_depth - offset) / gain if gain > 0 else self.power_max
         u = min(max(u if math.isfinite(u) else self.power_max, self.power_min),
                 self.power_max)
         # melt-through is judged on the depth the layer settles at (a run starts from

@@ -221,6 +221,44 @@ def _check_manifest(run_dir: Path, name: str, keys: list[str], resume: bool) -> 
         Path(tmp).write_text(json.dumps(manifest, indent=1))
 
 
+def adopt_finished(run_dir: str | os.PathLike[str], tasks: Sequence[Mapping[str, Any]]) -> int:
+    """Keep the results a run directory already has when a study's task list changed
+    (powers, inputs, rungs or seeds added or removed), so that ``resume`` then runs only
+    the new tasks: the old sweep moves to ``<run_dir>.<n>`` and every result whose task
+    is still wanted is copied to its new place, checked by its task key. Returns the
+    number kept (0 if there was no sweep or nothing changed)."""
+    import shutil
+
+    run_dir = Path(run_dir)
+    manifest = run_dir / "sweep.json"
+    if not manifest.exists():
+        return 0
+    old_keys = json.loads(manifest.read_text()).get("task_keys") or []
+    new_keys = [task_key(t) for t in tasks]
+    if old_keys == new_keys:
+        return 0
+    n = 0
+    while run_dir.with_name(f"{run_dir.name}.{n}").exists():
+        n += 1
+    old_dir = run_dir.with_name(f"{run_dir.name}.{n}")
+    run_dir.rename(old_dir)
+    run_dir.mkdir()
+    where = {k: j for j, k in enumerate(new_keys)}
+    kept = 0
+    for i, key in enumerate(old_keys):
+        src = result_path(old_dir, i)
+        if key not in where or not src.exists():
+            continue
+        try:
+            read_result(src, key)
+        except ValueError:
+            continue  # a truncated or foreign file: that task runs again
+        shutil.copy2(src, result_path(run_dir, where[key]))
+        kept += 1
+    print(f"the task list changed: kept {kept} finished results of {old_dir}")
+    return kept
+
+
 def finished_tasks(run_dir: str | os.PathLike[str], tasks: Sequence[Mapping[str, Any]]
                    ) -> list[int]:
     """Indices of the tasks whose result file in ``run_dir`` reads back and matches."""

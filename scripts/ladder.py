@@ -20,7 +20,7 @@ Stages:
 * ``prints``: every print a task of :func:`agents.sweep.run_sweep` (one result file
   each, ``--resume`` skips those on disk, a progress bar over prints), one Numba thread
   per worker; with ``--resume`` a run directory whose task list changed (inputs,
-  rungs, seeds) keeps the prints it has (:func:`adopt_finished`). Recorded per layer:
+  rungs, seeds) keeps the prints it has (:func:`agents.sweep.adopt_finished`). Recorded per layer:
   depth, length, remelt depth and mask per segment (m), theta (K), unmelted fraction
   (-), wall and CPU seconds; per print the peak resident memory (MiB, the worker's
   high-water mark reset before the print).
@@ -56,7 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
-from agents.sweep import one_numba_thread, run_sweep  # noqa: E402
+from agents.sweep import adopt_finished, one_numba_thread, run_sweep  # noqa: E402
 from lpbf_env.io import atomic_write, code_version, dumps, utc_now  # noqa: E402
 
 VALIDATION_ROOT_SEED = 100_000
@@ -244,44 +244,6 @@ def finished_prints(cfg: Mapping[str, Any], run_dir: Path) -> list[dict[str, Any
         except ValueError:
             continue  # truncated or foreign: not finished
     return out
-
-
-def adopt_finished(prints_dir: Path, tasks: list[dict[str, Any]]) -> int:
-    """Keep the prints a run directory already has when the ladder's task list changed
-    (inputs, rungs or seeds added or removed): the old sweep moves to
-    ``prints.<n>`` and every result whose task is still wanted is copied to its new
-    place, checked by its task key. Returns the number kept (0 if nothing changed)."""
-    import shutil
-
-    from agents.sweep import read_result, result_path, task_key
-
-    manifest = prints_dir / "sweep.json"
-    if not manifest.exists():
-        return 0
-    old_keys = json.loads(manifest.read_text()).get("task_keys") or []
-    new_keys = [task_key(t) for t in tasks]
-    if old_keys == new_keys:
-        return 0
-    n = 0
-    while prints_dir.with_name(f"{prints_dir.name}.{n}").exists():
-        n += 1
-    old_dir = prints_dir.with_name(f"{prints_dir.name}.{n}")
-    prints_dir.rename(old_dir)
-    prints_dir.mkdir()
-    where = {k: j for j, k in enumerate(new_keys)}
-    kept = 0
-    for i, key in enumerate(old_keys):
-        src = result_path(old_dir, i)
-        if key not in where or not src.exists():
-            continue
-        try:
-            read_result(src, key)
-        except ValueError:
-            continue  # a truncated or foreign file: that print runs again
-        shutil.copy2(src, result_path(prints_dir, where[key]))
-        kept += 1
-    print(f"the ladder's prints changed: kept {kept} finished prints of {old_dir}")
-    return kept
 
 
 def run_prints(cfg: Mapping[str, Any], run_dir: Path, workers: int, resume: bool,

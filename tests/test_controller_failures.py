@@ -1,12 +1,11 @@
 """Controllers under failure: sensor noise on theta, injected solver failures, warnings
 recorded by the evaluator, and the study's bookkeeping (scripts/studies/controller_failures.py)."""
 
-import importlib.util
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from scripts_loader import load_script
 
 from agents.evaluate import (
     FAILURES,
@@ -120,11 +119,7 @@ def test_evaluator_records_warnings_and_fallbacks():
 
 
 def _study():
-    path = Path(__file__).parents[1] / "scripts" / "studies" / "controller_failures.py"
-    spec = importlib.util.spec_from_file_location("controller_failures", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/studies/controller_failures.py")
 
 
 def test_study_describes_what_each_method_did():

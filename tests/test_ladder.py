@@ -3,27 +3,20 @@ the ladder and the report end to end on the quick preset."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scripts_loader import load_script
 
 from lpbf_env import ladder as lad
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script(rel: str):
-    path = ROOT / rel
-    spec = importlib.util.spec_from_file_location(path.stem + "_under_test", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+_script = load_script
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -333,7 +326,7 @@ def test_report_quick_runs_the_ladder_and_every_stage(tmp_path, capsys):
     ladder_script.main(["--preset", "quick", "--run-dir", str(tmp_path / "ladder_run"),
                         "--workers", "1", "--resume", "--inputs", "const125",
                         "--stages", "prints,summary", "--out", str(tmp_path / "one.json")])
-    assert "kept 6 finished prints" in capsys.readouterr().out
+    assert "kept 6 finished results" in capsys.readouterr().out
     one = json.loads((tmp_path / "one.json").read_text())
     assert one["n_prints"] == one["n_prints_planned"] == 6
     with pytest.raises(SystemExit):  # a quick ladder never ships

@@ -12,6 +12,7 @@ import pytest
 
 from agents.sweep import (
     SweepError,
+    adopt_finished,
     one_numba_thread,
     read_result,
     result_path,
@@ -104,6 +105,22 @@ def test_resume_skips_finished_and_reruns_corrupt(tmp_path):
     _same(full, again)
     runs = sorted(int(p.name.split("_")[0]) for p in log.iterdir())
     assert runs == [0, 1, 1, 2, 3, 3]
+
+
+def test_a_changed_task_list_keeps_the_finished_results_and_runs_only_the_new(tmp_path):
+    log = tmp_path / "log"
+    old = _tasks(3, log=str(log))  # seeds 0, 1, 2
+    first = run_sweep(sweep_tasks.noisy_task, old, tmp_path / "run", workers=1, progress=False)
+    new = [{"seed": s, "log": str(log)} for s in (5, 2, 0)]  # one added, one dropped
+    assert adopt_finished(tmp_path / "run", new) == 2
+    assert (tmp_path / "run.0" / "sweep.json").exists()  # the old sweep is kept aside
+    again = run_sweep(sweep_tasks.noisy_task, new, tmp_path / "run", workers=1, resume=True,
+                      progress=False)
+    _same([again[1], again[2]], [first[2], first[0]])
+    runs = sorted(int(p.name.split("_")[0]) for p in log.iterdir())
+    assert runs == [0, 1, 2, 5]  # only seed 5 ran again
+    assert adopt_finished(tmp_path / "run", new) == 0  # unchanged: nothing to do
+    assert adopt_finished(tmp_path / "none", new) == 0  # no sweep there
 
 
 def test_failing_task_names_the_task_and_keeps_finished_results(tmp_path):

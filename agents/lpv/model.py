@@ -70,6 +70,18 @@ Files outside these bounds are rejected with the reason; models fitted in memory
 # --------------------------------------------------------------------------- least squares
 
 
+def steady_gain_offset(A: np.ndarray, B: np.ndarray, c: np.ndarray) -> tuple[float, float]:
+    """(gain m/W, offset m) of the first state's fixed point under a constant power u:
+    x* = (I - A)^-1 (B u + c), so depth* = gain u + offset; (0, 0) where I - A is
+    singular. The first row of (I - A)^-1 is written out for the 2 x 2 case."""
+    det = (1.0 - A[0, 0]) * (1.0 - A[1, 1]) - A[0, 1] * A[1, 0]
+    if det != 0.0 and math.isfinite(det):
+        gain = ((1.0 - A[1, 1]) * B[0] + A[0, 1] * B[1]) / det
+        offset = ((1.0 - A[1, 1]) * c[0] + A[0, 1] * c[1]) / det
+        return float(gain), float(offset)
+    return 0.0, 0.0
+
+
 def run_starts(mask: np.ndarray) -> np.ndarray:
     """Bool (N,): segment i starts a lit run (lit, and segment i-1 off or i = 0)."""
     mask = np.asarray(mask, dtype=bool).reshape(-1)
@@ -233,6 +245,15 @@ class LPVModel:
         """
         A, B, c, _ = self.at(theta)
         return simulate_affine(A, B, c, powers, None if mask is None else run_starts(mask))
+
+    def steady_power(self, theta: float, depth: float) -> float:
+        """Constant power (W, not clipped to any bound) whose steady-state depth at
+        ``theta`` (K) is ``depth`` (m), from :func:`steady_gain_offset` of the model at
+        theta (edge model outside the knots); +inf where the model's steady gain is not
+        positive (no power reaches it)."""
+        A, B, c, _ = self.at(theta)
+        gain, offset = steady_gain_offset(A, B, c)
+        return (float(depth) - offset) / gain if gain > 0 else math.inf
 
     @classmethod
     def fit(
