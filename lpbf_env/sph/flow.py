@@ -393,6 +393,21 @@ def near_rows(indptr, indices, x, z, radius):
 
 
 @nb.njit(cache=True)
+def _evaluation_rows(indptr, indices, phase, x_ref, z_ref, near, fp, n_threads):
+    """The rows the evaluations read, from the Verlet list built at ``x_ref``, ``z_ref``:
+    the walls' rows cut to their fluid neighbours (``lptr``/``lidx``, reaching the
+    cohesion's 2H), those cut to ``near`` (m, :func:`near_rows`: ``nptr``/``nidx``), and
+    each pass's chunks over ``n_threads`` threads. The first pass costs a particle its
+    2H rows when it sums the cohesion, its 2h rows otherwise; the second its 2h rows.
+    Returns (lptr, lidx, nptr, nidx, bounds_a, bounds_b)."""
+    lptr, lidx = walls_see_fluid(indptr, indices, phase)
+    nptr, nidx = near_rows(lptr, lidx, x_ref, z_ref, near)
+    bounds_a = _chunks(lptr if fp[FP_MFA] != 0.0 else nptr, phase, n_threads, _WALL_COST_A)
+    bounds_b = _chunks(nptr, phase, n_threads, _WALL_COST_B)
+    return lptr, lidx, nptr, nidx, bounds_a, bounds_b
+
+
+@nb.njit(cache=True)
 def _evaluate_into(threaded, bounds_a, bounds_b, select, mode, dt, marangoni, E, B, S, mass,
                    phase, T, fof, H, indptr, indices, fp, G, F, P, pair_f, R, ledger, cptr,
                    cidx):
@@ -495,16 +510,12 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
     # the list was built at: the skin test bounds the corrected positions, and the
     # predictor's lie up to dt / 2 |v| (|v| <= v_cap, checked every step) further on
     near = SUPPORT * fp[FP_H] + skin + dt * v_cap
-    lptr, lidx = walls_see_fluid(indptr, indices, phase)
-    nptr, nidx = near_rows(lptr, lidx, x_ref, z_ref, near)
-    P = (np.zeros(n, dtype=np.int64), np.zeros(nidx.shape[0], dtype=np.int64))
-    pair_f = np.zeros(nidx.shape[0])
     n_threads = _thread_count() if n >= PARALLEL_MIN else 1
     threaded = n_threads > 1
-    # the first pass's cost per particle: its 2H rows when it sums the cohesion, its 2h
-    # rows otherwise; the second pass's: its 2h rows
-    bounds_a = _chunks(lptr if fp[FP_MFA] != 0.0 else nptr, phase, n_threads, _WALL_COST_A)
-    bounds_b = _chunks(nptr, phase, n_threads, _WALL_COST_B)
+    lptr, lidx, nptr, nidx, bounds_a, bounds_b = _evaluation_rows(
+        indptr, indices, phase, x_ref, z_ref, near, fp, n_threads)
+    P = (np.zeros(n, dtype=np.int64), np.zeros(nidx.shape[0], dtype=np.int64))
+    pair_f = np.zeros(nidx.shape[0])
     rebuilds = 0
     a_max = 0.0
     for s in range(n_steps):
@@ -531,13 +542,10 @@ def advance(x, z, u, w, rho, H, mass, phase, T, fof, fp, dt, n_steps, skin, x_re
                                                      indices, False)
         if rebuilt:  # the only allocations inside the loop: the new lists and their cache
             rebuilds += 1
-            lptr, lidx = walls_see_fluid(indptr, indices, phase)
-            nptr, nidx = near_rows(lptr, lidx, x_ref, z_ref, near)
+            lptr, lidx, nptr, nidx, bounds_a, bounds_b = _evaluation_rows(
+                indptr, indices, phase, x_ref, z_ref, near, fp, n_threads)
             P = (P[0], np.zeros(nidx.shape[0], dtype=np.int64))
             pair_f = np.zeros(nidx.shape[0])
-            bounds_a = _chunks(lptr if fp[FP_MFA] != 0.0 else nptr, phase, n_threads,
-                               _WALL_COST_A)
-            bounds_b = _chunks(nptr, phase, n_threads, _WALL_COST_B)
     v2 = 0.0
     for i in range(n):
         if phase[i] == FLUID:

@@ -80,12 +80,12 @@ def main() -> None:
         for pkg in (base, lpbf_env):
             warm = make_plant(pkg, args.fidelity, {**kwargs, "n_layers": 1}, args.threads)
             warm.reset(seed=args.seed)
-            warm.print_layer(np.full(40, args.power))
+            warm.print_layer(np.full(warm.cfg.process.n_controls, args.power))
         plants = {"ref": make_plant(base, args.fidelity, kwargs, args.threads),
                   "this": make_plant(lpbf_env, args.fidelity, kwargs, args.threads)}
         for p in plants.values():
             p.reset(seed=args.seed)
-        power = np.full(40, args.power)
+        power = np.full(plants["this"].cfg.process.n_controls, args.power)
         rows = []
         for layer in range(args.n_layers):
             row: dict = {"layer": layer + 1}

@@ -62,6 +62,7 @@ def run_print(task: dict) -> dict:
     import gymnasium as gym
 
     import lpbf_env  # noqa: F401  (registers the environments)
+    from agents.lpv.identification import identification_profile
     from lpbf_env.sph.stability import StabilityError
 
     kw = {"fidelity": task["fidelity"], "dx": task["dx"], "n_layers": task["n_layers"],
@@ -92,7 +93,6 @@ def run_print(task: dict) -> dict:
             if task["kind"] == "constant":
                 u = np.where(mask, task["power"], 0.0)
             elif task["kind"] == "identification":
-                from agents.lpv.identification import identification_profile
                 u = identification_profile(rng, mask)
             else:
                 u = agent.act(obs, info)
@@ -111,7 +111,7 @@ def run_print(task: dict) -> dict:
             rec["theta"].append(float(info["theta"]))
             rec["power"].append(np.asarray(info["power"], dtype=float).tolist())
             done = bool(terminated or truncated)
-        out = {k: v for k, v in rec.items()}
+        out: dict = dict(rec)
         out["stability_error"] = error
         out["plant_version"] = str(info.get("plant_version", ""))
         if agent is not None:
